@@ -1,0 +1,140 @@
+"""Motion: local joint rotations, root trajectory and frame rate on one skeleton."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from . import quat
+from .errors import InvalidDataError
+from .skeleton import Skeleton
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """An animation clip.
+
+    Attributes:
+        skeleton: the joint hierarchy the clip animates.
+        rotations: local rotation of every joint per frame, unit (w, x, y, z). (T, J, 4) float64
+        root_positions: world position of the root joint per frame. (T, 3)
+        fps: frames per second.
+        translations: local translation of every joint per frame, for files that animate more than the
+            root's translation (Bandai BVH, IK feet in glTF); ``None`` means the rest offsets. Column 0
+            is ignored: ``root_positions`` is the root's. (T, J, 3) or None
+        name: clip name, for reports and output files.
+    """
+
+    skeleton: Skeleton
+    rotations: np.ndarray
+    root_positions: np.ndarray
+    fps: float
+    translations: np.ndarray | None = None
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        rot = np.asarray(self.rotations, dtype=np.float64)
+        pos = np.asarray(self.root_positions, dtype=np.float64)
+        j = self.skeleton.num_joints
+        if rot.ndim != 3 or rot.shape[1:] != (j, 4):
+            raise InvalidDataError(f"rotations must be (T, {j}, 4), got {rot.shape}")
+        t = rot.shape[0]
+        if pos.shape != (t, 3):
+            raise InvalidDataError(f"root_positions must be ({t}, 3), got {pos.shape}")
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise InvalidDataError(f"fps must be a positive number, got {self.fps}")
+        if not (np.all(np.isfinite(rot)) and np.all(np.isfinite(pos))):
+            raise InvalidDataError("motion holds NaN or infinite values")
+        norms = np.linalg.norm(rot, axis=-1)
+        if t and norms.min() < 1e-6:
+            raise InvalidDataError("motion holds zero-length quaternions")
+        tr = self.translations
+        if tr is not None:
+            tr = np.asarray(tr, dtype=np.float64)
+            if tr.shape != (t, j, 3):
+                raise InvalidDataError(f"translations must be ({t}, {j}, 3), got {tr.shape}")
+            if not np.all(np.isfinite(tr)):
+                raise InvalidDataError("motion translations hold NaN or infinite values")
+        object.__setattr__(self, "rotations", rot / norms[..., None] if t else rot)
+        object.__setattr__(self, "root_positions", pos)
+        object.__setattr__(self, "translations", tr)
+        object.__setattr__(self, "fps", float(self.fps))
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.rotations.shape[0])
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first frame to the last."""
+        return max(self.num_frames - 1, 0) / self.fps
+
+    def fk(self) -> tuple[np.ndarray, np.ndarray]:
+        """World rotations (T, J, 4) and world positions (T, J, 3) of every frame."""
+        return self.skeleton.fk(self.rotations, self.root_positions, self.local_translations())
+
+    def local_translations(self) -> np.ndarray | None:
+        """Per-frame local translations with the root's filled in, or None when they are the rest offsets."""
+        if self.translations is None:
+            return None
+        tr = self.translations.copy()
+        tr[:, 0] = self.root_positions
+        return tr
+
+    def slice(self, start: int, stop: int | None = None) -> "Motion":
+        """Frames ``start:stop``."""
+        sl = np.s_[start:stop]
+        return replace(self, rotations=self.rotations[sl], root_positions=self.root_positions[sl],
+                       translations=None if self.translations is None else self.translations[sl])
+
+    def resample(self, fps: float) -> "Motion":
+        """The clip at another frame rate: slerp for rotations, linear for translations.
+
+        The first frame is kept; the last output frame is the last one that fits in the clip's duration.
+        """
+        return resample(self, fps)
+
+    @classmethod
+    def rest(cls, skeleton: Skeleton, num_frames: int = 1, fps: float = 30.0, name: str = "rest") -> "Motion":
+        """A clip that holds the rest pose."""
+        rot = np.broadcast_to(skeleton.rest_rotations, (num_frames, skeleton.num_joints, 4)).copy()
+        pos = np.broadcast_to(skeleton.rest_offsets[0], (num_frames, 3)).copy()
+        return cls(skeleton, rot, pos, fps, None, name)
+
+
+def sample_times(num_frames: int, fps_in: float, fps_out: float) -> np.ndarray:
+    """Fractional source-frame indices of an ``fps_out`` resampling of ``num_frames`` frames. (T_out,)"""
+    if num_frames <= 1:
+        return np.zeros(max(num_frames, 0))
+    duration = (num_frames - 1) / fps_in
+    count = int(np.floor(duration * fps_out + 1e-9)) + 1
+    return np.minimum(np.arange(count) * (fps_in / fps_out), num_frames - 1)
+
+
+def interpolate_frames(values: np.ndarray, times: np.ndarray, rotations: bool) -> np.ndarray:
+    """Sample per-frame ``values`` (T, ...) at fractional frame indices ``times`` (T_out,).
+
+    Rotations (last axis 4) use slerp, anything else linear interpolation.
+    """
+    t = np.asarray(times, dtype=np.float64)
+    i0 = np.clip(np.floor(t).astype(np.int64), 0, max(values.shape[0] - 1, 0))
+    i1 = np.minimum(i0 + 1, values.shape[0] - 1)
+    w = (t - i0).reshape((-1,) + (1,) * (values.ndim - 1))
+    a, b = values[i0], values[i1]
+    if rotations:
+        return quat.slerp(a, b, w)
+    return (1.0 - w) * a + w * b
+
+
+def resample(motion: Motion, fps: float) -> Motion:
+    """See :meth:`Motion.resample`."""
+    if not (np.isfinite(fps) and fps > 0):
+        raise InvalidDataError(f"target fps must be positive, got {fps}")
+    if abs(fps - motion.fps) < 1e-9 * max(fps, 1.0):
+        return motion
+    t = sample_times(motion.num_frames, motion.fps, fps)
+    rot = interpolate_frames(motion.rotations, t, rotations=True)
+    pos = interpolate_frames(motion.root_positions, t, rotations=False)
+    tr = None if motion.translations is None else interpolate_frames(motion.translations, t, rotations=False)
+    return Motion(motion.skeleton, rot, pos, fps, tr, motion.name)
