@@ -1,0 +1,604 @@
+"""BVH (Biovision hierarchy) motion: read into a :class:`~moma_rt.motion.Motion`, write one back.
+
+Reading follows the BVH semantics that real exporters rely on:
+
+- any rotation channel order per joint, with 0 to 3 rotation channels; the rotation is the product of the
+  per-channel axis rotations in channel order (``R = R_c0 @ R_c1 @ R_c2``, the last channel applied to a
+  vector first);
+- position channels are allowed on any joint and *replace* that joint's OFFSET as its local translation,
+  axis by axis (an axis without a channel keeps the OFFSET's value). Bandai files give every joint 6
+  channels; the ``Hips`` child of ``joint_Root`` carries the real trajectory in its position channels.
+- the root's position channels give ``Motion.root_positions``; a root without them stays at its OFFSET;
+- ``Motion.translations`` is kept only when some non-root joint's animated translation differs from its
+  OFFSET by more than ``1e-6`` times the skeleton's size somewhere in the clip, else it is None;
+- End Sites become ``Skeleton.end_site_parents`` / ``end_site_offsets``.
+
+The MOTION block is parsed with vectorised numpy: one split of the whole block, token counts per line from
+a byte scan, and one float conversion. Python never touches a value one by one unless it is looking for the
+line of an error.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import quat
+from ..errors import InvalidDataError, MomaError, ParseError, UnsupportedFormatError
+from ..frames import AXIS_VECTORS, to_y_up
+from ..motion import Motion
+from ..skeleton import Skeleton
+from .atomic import atomic_path
+
+# channel name (lower case) -> (is_rotation, axis index)
+_CHANNEL_KINDS = {
+    "xposition": (False, 0), "yposition": (False, 1), "zposition": (False, 2),
+    "xrotation": (True, 0), "yrotation": (True, 1), "zrotation": (True, 2),
+}
+_AXIS_LETTERS = "XYZ"
+
+# ASCII whitespace as bytes.split() understands it: the byte scan below must agree with the split.
+_WHITESPACE = np.zeros(256, dtype=bool)
+_WHITESPACE[[9, 10, 11, 12, 13, 32]] = True
+# Control bytes that never occur in a text file (everything below 0x20 except tab, LF, VT, FF, CR; and DEL).
+_CONTROL = np.zeros(256, dtype=bool)
+_CONTROL[[b for b in range(32) if b not in (9, 10, 11, 12, 13)] + [127]] = True
+
+_FRAMES_RE = re.compile(r"^\s*frames\s*:?\s*(\S+)\s*$", re.IGNORECASE)
+_FRAME_TIME_RE = re.compile(r"^\s*frame\s*time\s*:?\s*(\S+)\s*$", re.IGNORECASE)
+
+# Relative tolerance (times the skeleton's size) below which an animated translation equals its OFFSET on
+# reading (then Motion.translations stays None and memory stays low).
+TRANSLATION_TOLERANCE = 1e-6
+# The writer's tolerance is far tighter: a joint whose translation differs from its OFFSET by more than
+# float noise gets position channels, so sub-threshold differences in a motion that keeps its translations
+# are not dropped (several of them along a chain would add up).
+WRITE_TRANSLATION_TOLERANCE = 1e-12
+
+
+@dataclass
+class _Joint:
+    name: str
+    parent: int
+    line: int
+    offset: np.ndarray | None = None
+    # (is_rotation, axis) per channel, in file order
+    channels: list[tuple[bool, int]] = field(default_factory=list)
+    has_channels: bool = False
+
+
+# -- reading ------------------------------------------------------------------------------------------------
+
+
+def read_bvh(path: str | Path, *, up_axis: str = "auto") -> Motion:
+    """Read a BVH file into a Motion, rotated into moma-rt's Y-up frame.
+
+    Args:
+        path: the ``.bvh`` file.
+        up_axis: "auto" detects the file's up axis from the skeleton (Z-up files are rotated into Y-up);
+            a signed axis ("y", "z", "-x", ...) says which axis of the file points up.
+
+    Returns:
+        A Motion named after the file stem, ``fps = 1 / Frame Time``. Joints are in the file's order; names
+        are as in the file, and a name that repeats an earlier one gets a numeric suffix (``Hand``,
+        ``Hand_1``, ...) because skeleton names must be unique.
+
+    Raises:
+        ParseError: bad HIERARCHY syntax, unknown channels, missing MOTION / Frames / Frame Time, frame lines
+            with the wrong number of values, a truncated file, non-numeric values, empty or binary files.
+        InvalidDataError: NaN or infinite values (naming the line).
+        UnsupportedFormatError: more than one ROOT, or UTF-16 text.
+        Each error names the file and the 1-based line.
+    """
+    path = Path(path)
+    axis = str(up_axis).lower()
+    if axis != "auto" and axis not in AXIS_VECTORS:
+        raise MomaError(f"unknown up_axis {up_axis!r}; use 'auto' or one of {sorted(AXIS_VECTORS)}",
+                        path=path)
+    raw = _read_bytes(path)
+    text = _decode(raw, path)
+    lines = text.split("\n")
+    joints, end_parents, end_offsets, motion_line = _parse_hierarchy(lines, path)
+    frames, frame_time, data_line = _parse_motion_header(lines, motion_line, path)
+    data_start = _line_byte_offset(raw, data_line)
+    num_channels = sum(len(j.channels) for j in joints)
+    values = _parse_frames(raw[data_start:], data_line + 1, frames, num_channels, path, _last_line(lines))
+    try:
+        motion = _build_motion(joints, end_parents, end_offsets, values, frame_time, path.stem)
+        return to_y_up(motion, axis)
+    except MomaError as err:
+        raise err.with_path(path) from None
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise MomaError("file not found", path=path) from None
+    except OSError as err:
+        raise MomaError(f"cannot read file: {err.strerror or err}", path=path) from None
+    # One line-ending convention from here on: CRLF and lone CR become LF (the bytes and the decoded text
+    # then agree on where every line starts).
+    if b"\r" in raw:
+        raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    return raw
+
+
+def _decode(raw: bytes, path: Path) -> str:
+    if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        raise UnsupportedFormatError("UTF-16 text is not supported; save the BVH as UTF-8 or ASCII",
+                                     path=path, line=1)
+    if not raw.strip():
+        raise ParseError("empty file: expected HIERARCHY", path=path, line=1)
+    u = np.frombuffer(raw, dtype=np.uint8)
+    control = _CONTROL[u]
+    if control.any() and (u[control] == 0).any() or control.mean() > 0.01:
+        first = int(np.argmax(control))
+        line = int(np.count_nonzero(u[:first] == 10)) + 1
+        raise ParseError("binary data, not a BVH text file", path=path, line=line)
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        # latin-1 decodes any byte string; the control-byte check above is what rejects non-text.
+        return raw.decode("latin-1")
+
+
+def _last_line(lines: list[str]) -> int:
+    """1-based number of the last line that holds anything (1 for an empty file)."""
+    for index in range(len(lines) - 1, -1, -1):
+        if lines[index].strip():
+            return index + 1
+    return 1
+
+
+def _line_byte_offset(raw: bytes, line_index: int) -> int:
+    """Byte offset where 0-based line ``line_index`` starts (len(raw) when past the end)."""
+    pos = 0
+    for _ in range(line_index):
+        nxt = raw.find(b"\n", pos)
+        if nxt < 0:
+            return len(raw)
+        pos = nxt + 1
+    return pos
+
+
+def _parse_float(token: str, what: str, path: Path, line: int) -> float:
+    try:
+        v = float(token)
+    except ValueError:
+        raise ParseError(f"{what}: {token!r} is not a number", path=path, line=line) from None
+    if not np.isfinite(v):
+        raise InvalidDataError(f"{what}: {token!r} is not finite", path=path, line=line)
+    return v
+
+
+def _tokenize_hierarchy(lines: list[str], path: Path) -> tuple[list[tuple], int]:
+    """Hierarchy tokens ``(kind, value, line)`` up to the MOTION line, and that line's 0-based index."""
+    tokens: list[tuple] = []
+    for index, text in enumerate(lines):
+        n = index + 1
+        parts = text.split()
+        i = 0
+        while i < len(parts):
+            word = parts[i]
+            key = word.upper()
+            if key == "MOTION":
+                if i != 0 or len(parts) != 1:
+                    raise ParseError("MOTION must stand on a line of its own", path=path, line=n)
+                return tokens, index
+            if key == "HIERARCHY":
+                tokens.append(("hierarchy", None, n))
+                i += 1
+            elif key in ("ROOT", "JOINT"):
+                rest = parts[i + 1:]
+                brace = rest.index("{") if "{" in rest else len(rest)
+                name = " ".join(rest[:brace])
+                if not name:
+                    raise ParseError(f"{word} without a name", path=path, line=n)
+                tokens.append((key.lower(), name, n))
+                i += 1 + brace
+            elif key == "END":
+                tokens.append(("end", None, n))
+                i += 2 if i + 1 < len(parts) and parts[i + 1].upper() == "SITE" else 1
+            elif word == "{":
+                tokens.append(("open", None, n))
+                i += 1
+            elif word == "}":
+                tokens.append(("close", None, n))
+                i += 1
+            elif key == "OFFSET":
+                vals = parts[i + 1:i + 4]
+                if len(vals) != 3:
+                    raise ParseError(f"OFFSET needs 3 numbers, found {len(vals)}", path=path, line=n)
+                offset = np.array([_parse_float(v, "OFFSET", path, n) for v in vals])
+                tokens.append(("offset", offset, n))
+                i += 4
+            elif key == "CHANNELS":
+                if i + 1 >= len(parts):
+                    raise ParseError("CHANNELS without a count", path=path, line=n)
+                try:
+                    count = int(parts[i + 1])
+                except ValueError:
+                    raise ParseError(f"CHANNELS count {parts[i + 1]!r} is not an integer",
+                                     path=path, line=n) from None
+                if not 0 <= count <= 6:
+                    raise ParseError(f"CHANNELS count must be 0 to 6, got {count}", path=path, line=n)
+                names = parts[i + 2:i + 2 + count]
+                if len(names) != count:
+                    raise ParseError(f"CHANNELS {count} lists {len(names)} channel names", path=path, line=n)
+                channels = []
+                for c in names:
+                    kind = _CHANNEL_KINDS.get(c.lower())
+                    if kind is None:
+                        raise ParseError(f"unknown channel {c!r} (expected X/Y/Z position or rotation)",
+                                         path=path, line=n)
+                    if kind in channels:
+                        raise ParseError(f"channel {c!r} given twice", path=path, line=n)
+                    channels.append(kind)
+                tokens.append(("channels", channels, n))
+                i += 2 + count
+            else:
+                raise ParseError(f"unexpected {word!r} in HIERARCHY", path=path, line=n)
+    raise ParseError("no MOTION section" if tokens else "no HIERARCHY found", path=path, line=_last_line(lines))
+
+
+def _parse_hierarchy(lines: list[str], path: Path):
+    """Joints, end sites and the 0-based index of the MOTION line, from the HIERARCHY section."""
+    tokens, motion_line = _tokenize_hierarchy(lines, path)
+    joints: list[_Joint] = []
+    end_parents: list[int] = []
+    end_offsets: list[np.ndarray] = []
+    # Stack of open blocks: ("joint", index) or ("end", [offset or None]).
+    stack: list[tuple[str, object]] = []
+    pending: tuple[str, object, int] | None = None  # a ROOT/JOINT/End Site waiting for its "{"
+    root_closed = False
+    seen_hierarchy = False
+
+    def fail(msg: str, line: int) -> None:
+        raise ParseError(msg, path=path, line=line)
+
+    for kind, value, line in tokens:
+        if pending is not None and kind != "open":
+            fail(f"expected '{{' after the {pending[0].upper()} on line {pending[2]}", line)
+        if kind == "hierarchy":
+            if seen_hierarchy or joints:
+                fail("HIERARCHY given twice", line)
+            seen_hierarchy = True
+        elif kind == "root":
+            if root_closed or stack:
+                if root_closed:
+                    raise UnsupportedFormatError("more than one ROOT: moma-rt reads one skeleton per file",
+                                                 path=path, line=line)
+                fail("ROOT inside another joint", line)
+            pending = ("root", value, line)
+        elif kind == "joint":
+            if not stack or stack[-1][0] != "joint":
+                fail("JOINT outside a ROOT or JOINT block", line)
+            pending = ("joint", value, line)
+        elif kind == "end":
+            if not stack or stack[-1][0] != "joint":
+                fail("End Site outside a joint", line)
+            pending = ("end", None, line)
+        elif kind == "open":
+            if pending is None:
+                fail("unexpected '{'", line)
+            what, name, _ = pending
+            pending = None
+            if what == "end":
+                stack.append(("end", [None, line]))
+            else:
+                parent = -1 if what == "root" else int(stack[-1][1])
+                joints.append(_Joint(name=name, parent=parent, line=line))
+                stack.append(("joint", len(joints) - 1))
+        elif kind == "close":
+            if not stack:
+                fail("unmatched '}'", line)
+            what, info = stack.pop()
+            if what == "end":
+                if info[0] is None:
+                    fail("End Site without an OFFSET", line)
+                end_parents.append(int(stack[-1][1]))
+                end_offsets.append(info[0])
+            else:
+                joint = joints[int(info)]
+                if joint.offset is None:
+                    fail(f"joint {joint.name!r} has no OFFSET", line)
+                if not stack:
+                    root_closed = True
+        elif kind == "offset":
+            if not stack:
+                fail("OFFSET outside a joint", line)
+            what, info = stack[-1]
+            if what == "end":
+                if info[0] is not None:
+                    fail("End Site has a second OFFSET", line)
+                info[0] = value
+            else:
+                joint = joints[int(info)]
+                if joint.offset is not None:
+                    fail(f"joint {joint.name!r} has a second OFFSET", line)
+                joint.offset = value
+        elif kind == "channels":
+            if not stack or stack[-1][0] != "joint":
+                fail("CHANNELS outside a joint", line)
+            joint = joints[int(stack[-1][1])]
+            if joint.has_channels:
+                fail(f"joint {joint.name!r} has a second CHANNELS line", line)
+            joint.channels = value
+            joint.has_channels = True
+    motion_n = motion_line + 1
+    if pending is not None:
+        fail(f"expected '{{' after the {pending[0].upper()} on line {pending[2]}", motion_n)
+    if stack:
+        fail(f"{len(stack)} block(s) not closed before MOTION (missing '}}')", motion_n)
+    if not joints:
+        fail("HIERARCHY holds no ROOT", motion_n)
+    return joints, end_parents, end_offsets, motion_line
+
+
+def _parse_motion_header(lines: list[str], motion_line: int, path: Path) -> tuple[int, float, int]:
+    """``Frames``, ``Frame Time`` and the 0-based index of the last header line."""
+    index = motion_line + 1
+    header = []
+    while index < len(lines) and len(header) < 2:
+        if lines[index].strip():
+            header.append(index)
+        index += 1
+    if not header:
+        raise ParseError("MOTION without a 'Frames:' line", path=path, line=_last_line(lines))
+    m = _FRAMES_RE.match(lines[header[0]])
+    if m is None:
+        raise ParseError(f"expected 'Frames: N', found {lines[header[0]].strip()[:60]!r}",
+                         path=path, line=header[0] + 1)
+    try:
+        frames = int(m.group(1))
+    except ValueError:
+        raise ParseError(f"Frames: {m.group(1)!r} is not an integer", path=path, line=header[0] + 1) from None
+    if frames < 0:
+        raise ParseError(f"Frames: must not be negative, got {frames}", path=path, line=header[0] + 1)
+    if len(header) < 2:
+        raise ParseError("missing 'Frame Time:' line", path=path, line=_last_line(lines))
+    m = _FRAME_TIME_RE.match(lines[header[1]])
+    if m is None:
+        raise ParseError(f"expected 'Frame Time: seconds', found {lines[header[1]].strip()[:60]!r}",
+                         path=path, line=header[1] + 1)
+    try:
+        frame_time = float(m.group(1))
+    except ValueError:
+        raise ParseError(f"Frame Time: {m.group(1)!r} is not a number", path=path,
+                         line=header[1] + 1) from None
+    if not (np.isfinite(frame_time) and frame_time > 0 and np.isfinite(1.0 / frame_time)):
+        raise ParseError(f"Frame Time must be a positive number of seconds, got {m.group(1)!r}",
+                         path=path, line=header[1] + 1)
+    return frames, frame_time, header[1] + 1
+
+
+def _parse_frames(block: bytes, first_line: int, frames: int, channels: int, path: Path,
+                  last_line: int) -> np.ndarray:
+    """The (frames, channels) values of the frame lines in ``block``, which starts at 1-based ``first_line``.
+
+    Blank lines are ignored; every other line is a frame of exactly ``channels`` numbers.
+    """
+    u = np.frombuffer(block, dtype=np.uint8)
+    ws = _WHITESPACE[u]
+    starts = np.flatnonzero(~ws[1:] & ws[:-1]) + 1
+    if u.size and not ws[0]:
+        starts = np.concatenate([[0], starts])
+    newlines = np.flatnonzero(u == 10)
+    token_line = np.searchsorted(newlines, starts)  # 0-based line within the block, per token
+    counts = np.bincount(token_line, minlength=newlines.size + 1)
+    filled = np.flatnonzero(counts)
+    if filled.size < frames:
+        have = filled.size
+        detail = ""
+        if have and counts[filled[-1]] != channels:
+            detail = f"; its last frame line has {counts[filled[-1]]} of {channels} values"
+        raise ParseError(f"truncated: Frames: declares {frames} frames but the file ends after {have} frame "
+                         f"line(s){detail}", path=path, line=last_line)
+    if filled.size > frames:
+        extra = int(filled[frames])
+        raise ParseError(f"more frame lines than the {frames} that Frames: declares",
+                         path=path, line=first_line + extra)
+    wrong = np.flatnonzero(counts[filled] != channels)
+    if wrong.size:
+        bad = int(filled[wrong[0]])
+        raise ParseError(f"frame line has {counts[bad]} values, the HIERARCHY declares {channels} channels",
+                         path=path, line=first_line + bad)
+    tokens = block.split()
+    try:
+        values = np.array(tokens, dtype=np.float64)
+    except ValueError:
+        # Only on failure: find the first bad token to name its line.
+        for k, tok in enumerate(tokens):
+            try:
+                float(tok)
+            except ValueError:
+                text = tok[:40].decode("latin-1")
+                raise ParseError(f"{text!r} is not a number", path=path,
+                                 line=first_line + int(token_line[k])) from None
+        raise ParseError("frame values are not numbers", path=path, line=first_line) from None
+    finite = np.isfinite(values)
+    if not finite.all():
+        k = int(np.argmin(finite))
+        raise InvalidDataError(f"frame value {tokens[k][:40].decode('latin-1')!r} is NaN or infinite",
+                               path=path, line=first_line + int(token_line[k]))
+    return values.reshape(frames, channels)
+
+
+def _unique_names(names: list[str]) -> list[str]:
+    """Names made unique: a repeat gets ``_1``, ``_2``, ... (skipping suffixes already taken)."""
+    taken = set(names)
+    seen: set[str] = set()
+    out = []
+    for n in names:
+        if n in seen:
+            k = 1
+            while f"{n}_{k}" in taken:
+                k += 1
+            n = f"{n}_{k}"
+            taken.add(n)
+        seen.add(n)
+        out.append(n)
+    return out
+
+
+def skeleton_size(skeleton: Skeleton) -> float:
+    """Largest extent of the rest pose over the three axes (joints and end sites); 1 if it is a point."""
+    r, p = skeleton.rest_pose
+    pts = np.concatenate([p, skeleton.end_site_positions(r, p)], axis=0)
+    size = float(np.ptp(pts, axis=0).max())
+    return size if size > 0 else 1.0
+
+
+def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: list[np.ndarray],
+                  values: np.ndarray, frame_time: float, name: str) -> Motion:
+    offsets = np.stack([j.offset for j in joints])
+    skeleton = Skeleton(tuple(_unique_names([j.name for j in joints])), [j.parent for j in joints], offsets,
+                        None, np.asarray(end_parents, dtype=np.int64),
+                        np.asarray(end_offsets, dtype=np.float64).reshape(-1, 3))
+    t = values.shape[0]
+    rotations = np.empty((t, len(joints), 4))
+    translated: dict[int, np.ndarray] = {}
+    column = 0
+    for index, joint in enumerate(joints):
+        q = quat.identity((t,))
+        local = None
+        for is_rotation, axis in joint.channels:
+            v = values[:, column]
+            column += 1
+            if is_rotation:
+                unit = np.zeros(3)
+                unit[axis] = 1.0
+                q = quat.mul(q, quat.from_axis_angle(unit, np.deg2rad(v)))
+            else:
+                if local is None:
+                    local = np.broadcast_to(joint.offset, (t, 3)).copy()
+                local[:, axis] = v
+        rotations[:, index] = q
+        if local is not None:
+            translated[index] = local
+    root_positions = translated.pop(0, None)
+    if root_positions is None:
+        root_positions = np.broadcast_to(offsets[0], (t, 3)).copy()
+    translations = None
+    tolerance = TRANSLATION_TOLERANCE * skeleton_size(skeleton)
+    moving = [j for j, tr in translated.items() if t and np.abs(tr - offsets[j]).max() > tolerance]
+    if moving:
+        translations = np.broadcast_to(offsets, (t, len(joints), 3)).copy()
+        for j, tr in translated.items():
+            translations[:, j] = tr
+        translations[:, 0] = root_positions
+    return Motion(skeleton, rotations, root_positions, 1.0 / frame_time, translations, name)
+
+
+# -- writing ------------------------------------------------------------------------------------------------
+
+
+def _sanitize_names(names: tuple[str, ...]) -> list[str]:
+    clean = [re.sub(r"\s+", "_", n.strip()) or f"joint{j}" for j, n in enumerate(names)]
+    # BVH reads braces as structure; keep them out of names.
+    clean = [n.replace("{", "_").replace("}", "_") for n in clean]
+    return _unique_names(clean)
+
+
+def _depth_first(skeleton: Skeleton) -> list[int]:
+    """Joint indices in depth-first order, the order BVH writes blocks and frame columns in."""
+    order: list[int] = []
+    stack = [0]
+    children = skeleton.children
+    while stack:
+        j = stack.pop()
+        order.append(j)
+        stack.extend(reversed(children[j]))
+    return order
+
+
+def animated_translation_joints(motion: Motion, tolerance: float = WRITE_TRANSLATION_TOLERANCE) -> np.ndarray:
+    """Non-root joints whose translation in ``motion`` differs from their rest offset somewhere by more
+    than ``tolerance`` times the skeleton's size. (K,) int"""
+    if motion.translations is None or motion.num_frames == 0:
+        return np.zeros(0, dtype=np.int64)
+    sk = motion.skeleton
+    diff = np.abs(motion.translations - sk.rest_offsets).max(axis=(0, 2))
+    diff[0] = 0.0
+    return np.flatnonzero(diff > tolerance * skeleton_size(sk))
+
+
+def _fmt(v: np.ndarray) -> str:
+    return " ".join("%.9g" % float(x) for x in v)
+
+
+def write_bvh(motion: Motion, path: str | Path, *, rotation_order: str = "ZXY") -> None:
+    """Write ``motion`` as a BVH file, atomically.
+
+    The root, and every joint whose translation is animated (``motion.translations`` differs from the rest
+    offset), get 6 channels (``Xposition Yposition Zposition`` then the rotations in ``rotation_order``);
+    the other joints get 3 rotation channels. BVH has no rest rotations, so the motion's local rotations
+    are written as the channel values and the skeleton's rest offsets as OFFSETs: FK positions are
+    unchanged. End sites become End Site blocks. Joint names have whitespace replaced by ``_`` (and are
+    made unique again); joints are written depth-first, which is the order a reader gets them back in.
+    Values carry 9 significant digits, enough for a round trip well inside 1e-5 of the character's size.
+    """
+    path = Path(path)
+    order = str(rotation_order).upper()
+    if len(order) != 3 or set(order) != set("XYZ"):
+        raise MomaError(f"rotation_order must be a permutation of 'XYZ', got {rotation_order!r}", path=path)
+    sk = motion.skeleton
+    names = _sanitize_names(sk.names)
+    animated = set(int(j) for j in animated_translation_joints(motion))
+    with_position = {0} | animated
+    translations = motion.local_translations()
+    ends_of: list[list[int]] = [[] for _ in range(sk.num_joints)]
+    for e, p in enumerate(sk.end_site_parents):
+        ends_of[int(p)].append(e)
+    rot_channels = " ".join(f"{a}rotation" for a in order)
+    out = ["HIERARCHY"]
+    dfs = _depth_first(sk)
+    # Emit blocks depth-first with an explicit stack of (joint, closing?) so deep chains need no recursion.
+    stack: list[tuple[int, bool]] = [(0, False)]
+    depth = 0
+    while stack:
+        j, closing = stack.pop()
+        if closing:
+            for e in ends_of[j]:
+                pad = "\t" * depth
+                out += [f"{pad}End Site", f"{pad}{{", f"{pad}\tOFFSET {_fmt(sk.end_site_offsets[e])}", f"{pad}}}"]
+            depth -= 1
+            out.append("\t" * depth + "}")
+            continue
+        pad = "\t" * depth
+        out.append(f"{pad}{'ROOT' if j == 0 else 'JOINT'} {names[j]}")
+        out.append(f"{pad}{{")
+        out.append(f"{pad}\tOFFSET {_fmt(sk.rest_offsets[j])}")
+        if j in with_position:
+            out.append(f"{pad}\tCHANNELS 6 Xposition Yposition Zposition {rot_channels}")
+        else:
+            out.append(f"{pad}\tCHANNELS 3 {rot_channels}")
+        depth += 1
+        stack.append((j, True))
+        stack.extend((c, False) for c in reversed(sk.children[j]))
+    t = motion.num_frames
+    columns = []
+    for j in dfs:
+        if j in with_position:
+            columns.append(motion.root_positions if j == 0 else translations[:, j])
+        columns.append(quat.to_euler(motion.rotations[:, j], order, degrees=True))
+    data = np.concatenate(columns, axis=1) if t else np.zeros((0, 0))
+    # Exact zeros print as "0" rather than "-0", and tiny Euler noise stays readable.
+    data = np.where(data == 0.0, 0.0, data)
+    out += ["MOTION", f"Frames: {t}", "Frame Time: %.9g" % (1.0 / motion.fps)]
+    header = "\n".join(out) + "\n"
+    body = ""
+    if t:
+        # One formatting call for the whole block, no Python loop over frames.
+        row = " ".join(["%.9g"] * data.shape[1])
+        body = ("\n".join([row] * t) % tuple(data.ravel().tolist())) + "\n"
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8", newline="\n") as f:
+            f.write(header)
+            f.write(body)
