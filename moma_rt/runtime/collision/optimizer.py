@@ -1,0 +1,286 @@
+"""The shape-aware optimizer: per frame, L-BFGS-B on rotation increments against a self-collision penalty.
+
+Per frame ``t`` (lengths divided by the character's height):
+
+    L(delta) = lam * xi(delta) / F + (1 - lam) * (MSE(delta) + temporal_weight * TEMP(delta))
+
+- ``xi``: the bidirectional conic-field penalty of the colliding face pairs (``method="face"``), or the
+  per-vertex penetration penalty of :mod:`vertex_baseline` (``method="vertex"``); ``F`` the number of faces
+  (vertices for the vertex variant) so the term is a per-element average;
+- ``MSE``: mean over joints of the squared distance between the joint positions and the reference's, the
+  reference moved so its root coincides with the frame's root (root-aligned);
+- ``TEMP``: the same mean of the change of that correction since the previous optimised frame, which keeps
+  the corrections smooth in time.
+
+Variables are rotation-vector increments on the variable joints, each component bounded by
+``max_angle``, warm-started from the previous frame's solution. The penalty's pair set is detected at the
+current iterate and held fixed within one ``scipy.optimize.minimize(method="L-BFGS-B", jac=True)`` solve;
+detection and solve repeat up to ``redetect`` times per frame, stopping early once no pair is left.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import minimize
+
+from ... import quat
+from ...character import Character
+from ...errors import InvalidDataError
+from ...motion import Motion
+from .detect import CollisionModel
+from .kinematics import FramePose
+from .parts import default_variable_joints
+from .penalty import PenaltyPlan
+
+DEFAULT_SIGMA = 0.05
+DEFAULT_TEMPORAL_WEIGHT = 0.5
+DEFAULT_MAX_ITER = 30
+DEFAULT_MAX_ANGLE = np.pi / 4
+
+
+@dataclass
+class CollisionReport:
+    """What the optimizer did, per frame.
+
+    Attributes:
+        method: "face" or "vertex".
+        collisions_before: penalised colliding face pairs of the input. (T,) int
+        collisions_after: the same for the output. (T,) int
+        fie_before: percentage of faces in penalised collisions, input. (T,)
+        fie_after: the same for the output. (T,)
+        ms_per_frame: wall time of the optimisation of each frame (detections and solves, not the
+            before/after measurements). (T,)
+        iterations: L-BFGS-B iterations per frame, all solves together. (T,) int
+        evaluations: objective evaluations per frame. (T,) int
+        detections: detections run per frame. (T,) int
+        penalty_pairs: size of the penalty's pair set in the frame's first solve. (T,) int
+        load: ``os.getloadavg()`` at the start, as the timing context.
+    """
+
+    method: str
+    collisions_before: np.ndarray
+    collisions_after: np.ndarray
+    fie_before: np.ndarray
+    fie_after: np.ndarray
+    ms_per_frame: np.ndarray
+    iterations: np.ndarray
+    evaluations: np.ndarray
+    detections: np.ndarray
+    penalty_pairs: np.ndarray
+    load: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0))
+
+    def summary(self) -> dict[str, float]:
+        """Means over frames."""
+        return dict(method=self.method, frames=int(self.ms_per_frame.shape[0]),
+                    collisions_before=float(np.mean(self.collisions_before)),
+                    collisions_after=float(np.mean(self.collisions_after)),
+                    fie_before=float(np.mean(self.fie_before)), fie_after=float(np.mean(self.fie_after)),
+                    ms_per_frame=float(np.mean(self.ms_per_frame)),
+                    iterations=float(np.mean(self.iterations)), detections=float(np.mean(self.detections)))
+
+
+class FaceObjective:
+    """The face-based penalty: colliding face pairs, conic field on both faces of each pair."""
+
+    def __init__(self, model: CollisionModel, sigma: float) -> None:
+        self.model = model
+        self.sigma = sigma
+        self.normaliser = float(model.num_faces)
+
+    def detect(self, vertices: np.ndarray):
+        pairs = self.model.colliding_pairs(vertices)
+        return pairs, pairs.shape[0]
+
+    def plan(self, found) -> PenaltyPlan:
+        return PenaltyPlan(self.model.faces, found)
+
+    def evaluate(self, plan: PenaltyPlan, points: np.ndarray, need_grad: bool = True):
+        return plan.evaluate(points, self.sigma, need_grad, local=True)
+
+
+def skin_full(character: Character, pose: FramePose, state: dict, rest_rot: np.ndarray,
+              rest_pos: np.ndarray, scale: float) -> np.ndarray:
+    """All vertices of the frame under the state's increments, scaled. -> (V, 3)"""
+    rot, pos = pose.all_joints(state)
+    rr = quat.to_matrix(rest_rot)
+    m = np.einsum("jik,jlk->jil", rot, rr)  # W_j R_rest_j^T
+    t = pos - np.einsum("jik,jk->ji", m, rest_pos * scale)
+    blended = character.weight_matrix @ np.concatenate([m.reshape(-1, 9), t], axis=1)
+    v = character.vertices * scale
+    x = np.einsum("vij,vj->vi", blended[:, :9].reshape(-1, 3, 3), v) + blended[:, 9:]
+    return x
+
+
+def optimize_collisions(motion: Motion, character: Character, *, reference: Motion | None = None,
+                        lam: float = 0.7, method: str = "face", variable_joints=None, joint_groups=None,
+                        rest_pose=None, sigma: float | None = None, redetect: int = 3, excluded_pairs=None,
+                        temporal_weight: float = DEFAULT_TEMPORAL_WEIGHT, max_iter: int = DEFAULT_MAX_ITER,
+                        max_angle: float = DEFAULT_MAX_ANGLE, neighbour_hops: int = 2,
+                        rest_margin: float = 0.0, model: CollisionModel | None = None,
+                        measure: bool = True) -> tuple[Motion, CollisionReport]:
+    """Remove self-collisions of a skinned character from a motion, staying close to a reference.
+
+    Args:
+        motion: the clip on ``character``'s skeleton to repair.
+        character: the skinned character.
+        reference: whose joint positions to stay close to (same skeleton and frames); default ``motion``.
+        lam: weight of the penalty against the joint-position terms, in (0, 1). 0.7 is the paper's best.
+        method: "face" (conic field on colliding face pairs) or "vertex" (the per-vertex baseline).
+        variable_joints: joint indices or names the optimizer may rotate; default the non-leaf joints that
+            are not fingers.
+        joint_groups: part id per joint (J,); default each joint its own part.
+        rest_pose: (world_rot (J, 4), world_pos (J, 3)) whose contacts are never penalised; default the
+            skeleton's rest pose.
+        sigma: cone height of the field as a fraction of the height; default 0.05.
+        redetect: detections (and solves) per frame at most.
+        excluded_pairs: user pairs of joints whose parts are never penalised.
+        temporal_weight: weight of the temporal term relative to the MSE term.
+        max_iter: L-BFGS-B iterations per solve at most.
+        max_angle: bound on each component of a rotation increment, radians.
+        neighbour_hops, rest_margin: see :class:`CollisionModel`.
+        model: a prebuilt :class:`CollisionModel` (then joint_groups, rest_pose, excluded_pairs,
+            neighbour_hops and rest_margin are ignored).
+        measure: also detect on the input and output frames for the report (not timed).
+
+    Returns:
+        The optimised motion (same skeleton, frames, root and translations) and a :class:`CollisionReport`.
+    """
+    import os
+
+    if not character.has_mesh:
+        raise InvalidDataError(f"character {character.name!r} has no mesh; the shape stage needs one")
+    skel = character.skeleton
+    if motion.skeleton.num_joints != skel.num_joints:
+        raise InvalidDataError(f"motion has {motion.skeleton.num_joints} joints, character "
+                               f"{character.name!r} has {skel.num_joints}")
+    reference = motion if reference is None else reference
+    if reference.num_frames != motion.num_frames or reference.skeleton.num_joints != skel.num_joints:
+        raise InvalidDataError("reference must have the motion's frames and joints")
+    if not 0.0 < lam < 1.0:
+        raise InvalidDataError(f"lam must be in (0, 1), got {lam}")
+    if method not in ("face", "vertex"):
+        raise InvalidDataError(f"method must be 'face' or 'vertex', got {method!r}")
+    load = os.getloadavg()
+    if model is None:
+        model = CollisionModel(character, joint_groups=joint_groups, neighbour_hops=neighbour_hops,
+                               excluded_pairs=excluded_pairs, rest_pose=rest_pose, rest_margin=rest_margin)
+    if variable_joints is None:
+        variable = default_variable_joints(skel)
+    else:
+        variable = np.unique([skel.index(v) if isinstance(v, str) else int(v) for v in variable_joints])
+    sigma = DEFAULT_SIGMA if sigma is None else float(sigma)
+    if method == "face":
+        objective = FaceObjective(model, sigma)
+    else:
+        from .vertex_baseline import VertexObjective
+        objective = VertexObjective(model)
+
+    height = model.height
+    scale = 1.0 / height
+    rest_rot, rest_pos = skel.rest_pose
+    nj = skel.num_joints
+    nv = variable.shape[0]
+    tr = motion.local_translations()
+    base_rot, base_pos = motion.fk()
+    _, ref_pos = reference.fk()
+    # Root-aligned reference: the reference's pose moved onto the motion's root.
+    target = (ref_pos - ref_pos[:, :1] + base_pos[:, :1]) * scale
+    out_rot = motion.rotations.copy()
+    nt = motion.num_frames
+    ms = np.zeros(nt)
+    iters = np.zeros(nt, dtype=np.int64)
+    evals = np.zeros(nt, dtype=np.int64)
+    dets = np.zeros(nt, dtype=np.int64)
+    first_pairs = np.zeros(nt, dtype=np.int64)
+    bounds = [(-max_angle, max_angle)] * (3 * nv)
+    delta = np.zeros((nv, 3))
+    prev_correction = None
+    for t in range(nt):
+        start = time.perf_counter()
+        pose = FramePose(skel, motion.rotations[t], motion.root_positions[t], None if tr is None else tr[t],
+                         variable, scale, base_world=(base_rot[t], base_pos[t]))
+        joints = pose.joint_points()
+        tgt = target[t]
+        temporal = prev_correction if prev_correction is not None else None
+        for r in range(redetect):
+            state = pose.forward(delta)
+            x = skin_full(character, pose, state, rest_rot, rest_pos, scale)
+            found, count = objective.detect(x)
+            dets[t] += 1
+            if r == 0:
+                first_pairs[t] = count
+            if count == 0 and (r > 0 or not np.any(delta)):
+                break
+            if count:
+                plan = objective.plan(found)
+                ids = plan.vertex_ids
+                verts = pose.vertex_points(character.skin_joints[ids], character.skin_weights[ids],
+                                           character.vertices[ids], rest_rot, rest_pos, scale)
+            else:
+                plan = verts = None
+            fun = _make_objective(pose, joints, verts, plan, objective, tgt, temporal, lam, temporal_weight)
+            res = minimize(fun, delta.ravel(), jac=True, method="L-BFGS-B", bounds=bounds,
+                           options=dict(maxiter=max_iter, maxcor=10, ftol=1e-10, gtol=1e-9))
+            delta = res.x.reshape(nv, 3)
+            iters[t] += int(res.nit)
+            evals[t] += int(res.nfev)
+            if count == 0:
+                break
+        out_rot[t] = pose.rotations_with(delta)
+        state = pose.forward(delta)
+        p, _ = joints.positions(state)
+        prev_correction = p - tgt
+        ms[t] = (time.perf_counter() - start) * 1e3
+    result = replace(motion, rotations=out_rot)
+    before = after = np.zeros(nt, dtype=np.int64)
+    fie_b = fie_a = np.zeros(nt)
+    if measure:
+        before, fie_b = frame_collisions(model, character, motion)
+        after, fie_a = frame_collisions(model, character, result)
+    report = CollisionReport(method, before, after, fie_b, fie_a, ms, iters, evals, dets, first_pairs, load)
+    return result, report
+
+
+def _make_objective(pose: FramePose, joints, verts, plan, objective, target: np.ndarray,
+                    temporal: np.ndarray | None, lam: float, temporal_weight: float):
+    nj = target.shape[0]
+    w_pen = lam / objective.normaliser
+    w_pos = (1.0 - lam) / nj
+
+    def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
+        state = pose.forward(x.reshape(-1, 3))
+        p, yj = joints.positions(state)
+        diff = p - target
+        value = w_pos * float(np.sum(diff * diff))
+        g_p = 2.0 * w_pos * diff
+        if temporal is not None:
+            change = diff - temporal
+            value += w_pos * temporal_weight * float(np.sum(change * change))
+            g_p += 2.0 * w_pos * temporal_weight * change
+        torque = joints.torque(state, yj, g_p)
+        if plan is not None:
+            xv, yv = verts.positions(state)
+            xi, g_x = objective.evaluate(plan, xv)
+            value += w_pen * xi
+            torque += verts.torque(state, yv, w_pen * g_x)
+        return value, pose.delta_gradient(state, torque).ravel()
+
+    return fun
+
+
+def frame_collisions(model: CollisionModel, character: Character, motion: Motion) -> tuple[np.ndarray, np.ndarray]:
+    """Penalised colliding pairs and FIE (percent) per frame of a motion on the full mesh. -> (T,), (T,)"""
+    wr, wp = motion.fk()
+    counts = np.zeros(motion.num_frames, dtype=np.int64)
+    fie = np.zeros(motion.num_frames)
+    # Skin a few frames at a time: memory stays flat in clip length.
+    for s in range(0, motion.num_frames, 16):
+        x = character.skin(wr[s:s + 16], wp[s:s + 16])
+        for k in range(x.shape[0]):
+            pairs = model.colliding_pairs(x[k])
+            counts[s + k] = pairs.shape[0]
+            fie[s + k] = 100.0 * float(model.faces_in_pairs(pairs).mean())
+    return counts, fie

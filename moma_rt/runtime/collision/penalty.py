@@ -1,0 +1,219 @@
+"""The conic distance field penalty of Tzionas et al. (2016), written from its formulas, with its gradient.
+
+For a receiver triangle with circumcentre ``c``, unit normal ``n`` and circumradius ``r``, and an intruder
+vertex ``v`` (all lengths divided by the character's height, ``sigma`` a fraction of it)::
+
+    h = (v - c) . n                       height above the receiver's plane (negative: behind it)
+    d = |(v - c) - h n| / (r (1 - h / sigma))   radial distance inside the cone, 1 on its mantle
+    psi(h) = -(1 - 2 sigma) / (4 sigma^2) h^2 - h / (2 sigma) + (3 - 2 sigma) / 4   for -sigma < h < sigma
+           = -h + 1 - sigma                                                           for h <= -sigma
+           = 0                                                                        for h >= sigma
+    phi(v) = [d < 1] (1 - d) psi(h)
+
+and the penalty of a set of colliding face pairs ``(i, r)`` is
+``xi = sum_pairs sum_{v in i} phi_r(v)^2 + sum_{v in r} phi_i(v)^2`` (both directions).
+
+The gradient is written out by hand (reverse mode) through the field and the receiver's circumcentre,
+normal and radius, so it is exact wherever the field is differentiable; ``phi^2`` is C1 across the cone's
+mantle and its apex plane (``phi`` is 0 there).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross is slow on small batches; this is the same product for (..., 3) arrays.
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...i->...", a, b)
+
+
+def psi(h: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The cone's height profile and its derivative. (...,) -> psi (...,), dpsi/dh (...,)"""
+    h = np.asarray(h, dtype=np.float64)
+    quad = -(1.0 - 2.0 * sigma) / (4.0 * sigma * sigma)
+    inner = (h > -sigma) & (h < sigma)
+    below = h <= -sigma
+    value = np.where(inner, quad * h * h - h / (2.0 * sigma) + (3.0 - 2.0 * sigma) / 4.0,
+                     np.where(below, -h + 1.0 - sigma, 0.0))
+    slope = np.where(inner, 2.0 * quad * h - 1.0 / (2.0 * sigma), np.where(below, -1.0, 0.0))
+    return value, slope
+
+
+def receiver_frames(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> dict[str, np.ndarray]:
+    """Circumcentre, unit normal and circumradius of triangles, with what their gradients need.
+
+    Args:
+        a, b, c: triangle corners. (N, 3) each
+
+    Returns:
+        dict with ``centre`` (N, 3), ``normal`` (N, 3), ``radius`` (N,) and intermediates.
+    """
+    u = b - a
+    w = c - a
+    big_n = _cross(u, w)
+    nn = _dot(big_n, big_n)
+    nl = np.sqrt(nn)
+    uu = _dot(u, u)
+    ww = _dot(w, w)
+    m = uu[:, None] * w - ww[:, None] * u
+    q = _cross(m, big_n)
+    ql = np.sqrt(_dot(q, q))
+    centre = a + q / (2.0 * nn)[:, None]
+    radius = ql / (2.0 * nn)
+    normal = big_n / nl[:, None]
+    return dict(u=u, w=w, N=big_n, nn=nn, nl=nl, uu=uu, ww=ww, m=m, q=q, ql=ql, centre=centre,
+                radius=radius, normal=normal)
+
+
+def receiver_backward(fr: dict[str, np.ndarray], g_centre: np.ndarray, g_normal: np.ndarray,
+                      g_radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gradients on the corners from gradients on centre (N, 3), normal (N, 3), radius (N,). -> 3 x (N, 3)"""
+    u, w, big_n, nn, nl, m, q, ql = (fr[k] for k in ("u", "w", "N", "nn", "nl", "m", "q", "ql"))
+    two_nn = 2.0 * nn
+    # normal = N / |N|
+    n = fr["normal"]
+    g_big_n = (g_normal - _dot(g_normal, n)[:, None] * n) / nl[:, None]
+    # centre = a + q / (2 nn), radius = |q| / (2 nn)
+    g_q = g_centre / two_nn[:, None] + (g_radius / (two_nn * np.maximum(ql, 1e-300)))[:, None] * q
+    g_nn = -_dot(g_centre, q) / (two_nn * nn) - g_radius * ql / (two_nn * nn)
+    g_big_n = g_big_n + 2.0 * g_nn[:, None] * big_n
+    # q = m x N
+    g_m = _cross(big_n, g_q)
+    g_big_n = g_big_n + _cross(g_q, m)
+    # m = uu w - ww u
+    g_w = fr["uu"][:, None] * g_m - 2.0 * _dot(g_m, u)[:, None] * w
+    g_u = -fr["ww"][:, None] * g_m + 2.0 * _dot(g_m, w)[:, None] * u
+    # N = u x w
+    g_u = g_u + _cross(w, g_big_n)
+    g_w = g_w + _cross(g_big_n, u)
+    g_a = g_centre - g_u - g_w
+    return g_a, g_u, g_w
+
+
+def field_terms(v: np.ndarray, centre: np.ndarray, normal: np.ndarray, radius: np.ndarray,
+                sigma: float, need_grad: bool = True):
+    """phi of intruder points against receiver frames, and the gradient pieces of ``sum phi^2``.
+
+    Args:
+        v: intruder points. (E, 3)
+        centre, normal, radius: the receiver of each point. (E, 3), (E, 3), (E,)
+        sigma: cone height.
+
+    Returns:
+        phi (E,), and when ``need_grad`` the gradients of ``sum phi^2`` on v, centre, normal, radius
+        ((E, 3), (E, 3), (E, 3), (E,)), else None.
+    """
+    e = v - centre
+    h = _dot(e, normal)
+    rad = e - h[:, None] * normal
+    rl = np.sqrt(_dot(rad, rad))
+    s = 1.0 - h / sigma
+    inside_cone = s > 0.0
+    denom = radius * np.where(inside_cone, s, 1.0)
+    d = rl / denom
+    active = inside_cone & (d < 1.0)
+    ps, dps = psi(h, sigma)
+    phi = np.where(active, (1.0 - d) * ps, 0.0)
+    if not need_grad:
+        return phi, None
+    g_phi = 2.0 * phi
+    g_d = -g_phi * ps
+    g_h = g_phi * (1.0 - d) * dps + g_d * d / (np.where(inside_cone, s, 1.0) * sigma)
+    g_rl = g_d / denom
+    g_radius = -g_d * d / radius
+    g_rad = (g_rl / np.maximum(rl, 1e-300))[:, None] * rad
+    g_h = g_h - _dot(g_rad, normal)
+    g_e = g_rad + g_h[:, None] * normal
+    g_normal = -h[:, None] * g_rad + g_h[:, None] * e
+    return phi, (g_e, -g_e, g_normal, g_radius)
+
+
+def pair_penalty(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray, sigma: float,
+                 need_grad: bool = True) -> tuple[float, np.ndarray | None]:
+    """The bidirectional conic penalty ``xi`` of colliding face pairs, and its gradient on the vertices.
+
+    Args:
+        vertices: posed vertices. (V, 3)
+        faces: triangles. (F, 3)
+        pairs: colliding face pairs. (P, 2)
+        sigma: cone height (same units as ``vertices``).
+
+    Returns:
+        xi, and the gradient d xi / d vertices (V, 3) (None when ``need_grad`` is False).
+    """
+    plan = PenaltyPlan(faces, pairs)
+    return plan.evaluate(vertices, sigma, need_grad)
+
+
+class PenaltyPlan:
+    """The index bookkeeping of one fixed pair set, built once per solve and evaluated many times.
+
+    Vertices are addressed through a compact local numbering, so an evaluation touches only the vertices
+    of the faces in the pairs.
+
+    Attributes:
+        vertex_ids: the mesh vertices involved. (S,) int
+        num_evaluations: intruder-receiver evaluations, 6 per pair.
+    """
+
+    def __init__(self, faces: np.ndarray, pairs: np.ndarray) -> None:
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        recv_faces, recv_local = np.unique(pairs, return_inverse=True)
+        recv_local = recv_local.reshape(-1, 2)
+        corner_ids = np.asarray(faces)[recv_faces]  # (R, 3) mesh vertex ids
+        self.vertex_ids, local = np.unique(corner_ids, return_inverse=True)
+        self.receiver_corners = local.reshape(-1, 3)  # (R, 3) local vertex ids
+        # Evaluation e: corner k of face pairs[p, side] against receiver pairs[p, 1 - side].
+        intr = np.concatenate([recv_local[:, 0], recv_local[:, 1]])
+        recv = np.concatenate([recv_local[:, 1], recv_local[:, 0]])
+        self.eval_vertex = self.receiver_corners[intr].reshape(-1)  # (6P,) local vertex ids
+        self.eval_receiver = np.repeat(recv, 3)  # (6P,) local receiver ids
+        self.num_pairs = pairs.shape[0]
+        self.num_evaluations = self.eval_vertex.shape[0]
+
+    def evaluate(self, vertices: np.ndarray, sigma: float, need_grad: bool = True,
+                 local: bool = False) -> tuple[float, np.ndarray | None]:
+        """xi and its gradient. ``vertices`` is the full (V, 3) mesh, or (S, 3) when ``local``.
+
+        The gradient has the shape of ``vertices``.
+        """
+        if self.num_pairs == 0:
+            return 0.0, (np.zeros_like(vertices) if need_grad else None)
+        x = vertices if local else vertices[self.vertex_ids]
+        rc = self.receiver_corners
+        fr = receiver_frames(x[rc[:, 0]], x[rc[:, 1]], x[rc[:, 2]])
+        r = self.eval_receiver
+        phi, grads = field_terms(x[self.eval_vertex], fr["centre"][r], fr["normal"][r], fr["radius"][r],
+                                 sigma, need_grad)
+        xi = float(np.dot(phi, phi))
+        if not need_grad:
+            return xi, None
+        g_v, g_centre_e, g_normal_e, g_radius_e = grads
+        nrec = rc.shape[0]
+        g_centre = _scatter(r, g_centre_e, nrec)
+        g_normal = _scatter(r, g_normal_e, nrec)
+        g_radius = np.bincount(r, weights=g_radius_e, minlength=nrec)
+        g_a, g_b, g_c = receiver_backward(fr, g_centre, g_normal, g_radius)
+        ns = x.shape[0]
+        idx = np.concatenate([self.eval_vertex, rc[:, 0], rc[:, 1], rc[:, 2]])
+        g_local = _scatter(idx, np.concatenate([g_v, g_a, g_b, g_c]), ns)
+        if local:
+            return xi, g_local
+        g = np.zeros_like(vertices)
+        g[self.vertex_ids] = g_local
+        return xi, g
+
+
+def _scatter(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """Row sums of ``values`` (N, 3) grouped by ``index`` (N,). -> (size, 3)"""
+    out = np.empty((size, 3))
+    for k in range(3):
+        out[:, k] = np.bincount(index, weights=values[:, k], minlength=size)
+    return out
