@@ -407,6 +407,10 @@ def _parse_frames(block: bytes, first_line: int, frames: int, channels: int, pat
     wrong = np.flatnonzero(counts[filled] != channels)
     if wrong.size:
         bad = int(filled[wrong[0]])
+        if bad == int(filled[-1]) and counts[bad] < channels and not block.endswith(b"\n"):
+            # The last line stops short and the file has no final newline: cut off mid-line.
+            raise ParseError(f"truncated: the last frame line has {counts[bad]} of {channels} values",
+                             path=path, line=first_line + bad)
         raise ParseError(f"frame line has {counts[bad]} values, the HIERARCHY declares {channels} channels",
                          path=path, line=first_line + bad)
     tokens = block.split()
