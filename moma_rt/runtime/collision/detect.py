@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from ...character import Character
 from ...errors import InvalidDataError
 from .geometry import face_areas, face_boxes, triangles_intersect, vertex_normals
-from .parts import allowed_part_pairs, face_joints, normalise_groups
+from .parts import allowed_joint_pairs, face_joints, normalise_groups
 
 
 class CollisionModel:
@@ -23,10 +23,11 @@ class CollisionModel:
 
     Args:
         character: a skinned character.
-        joint_groups: part id per joint (J,); default each joint its own part. A face's part is the part
-            of its dominant joint.
-        neighbour_hops: part pairs within this many hops of the part graph are never penalised (2: parent,
-            child, grandparent, grandchild and siblings).
+        joint_groups: part id per joint (J,); default each joint its own part. A face's joint is the joint
+            that dominates its skin weights, its part that joint's part. Faces of one part are never
+            penalised against each other.
+        neighbour_hops: faces whose joints are within this many hops in the skeleton are never penalised
+            (2: parent, child, grandparent, grandchild and siblings).
         excluded_pairs: user pairs of joints (names or indices) whose parts are never penalised.
         rest_pose: (world_rot (J, 4), world_pos (J, 3)) of the pose whose contacts are filtered out;
             default the skeleton's rest pose.
@@ -37,7 +38,7 @@ class CollisionModel:
         faces: the character's faces. (F, 3)
         face_joint: dominant joint per face. (F,)
         face_part: part id per face. (F,)
-        allowed: part pairs that may be penalised. (G, G) bool
+        allowed: joint pairs that may be penalised. (J, J) bool
         rest_pairs: face pairs never penalised because they touch at rest or share a vertex, as sorted keys
             ``i * F + j`` with ``i < j``. (R,) int64
     """
@@ -56,11 +57,14 @@ class CollisionModel:
         self.face_joint = face_joints(character)
         self.face_part = self.joint_groups[self.face_joint]
         self.num_parts = int(self.joint_groups.max()) + 1
-        self.allowed = allowed_part_pairs(skel, self.joint_groups, neighbour_hops, excluded_pairs)
-        # Faces sorted by part: a part's faces are the slice order[start[g]:start[g + 1]].
-        self.order = np.argsort(self.face_part, kind="stable")
-        counts = np.bincount(self.face_part, minlength=self.num_parts)
-        self.part_start = np.concatenate([[0], np.cumsum(counts)])
+        self.allowed = allowed_joint_pairs(skel, self.joint_groups, neighbour_hops, excluded_pairs)
+        # The broad phase works on joints ("units"): faces sorted by joint, so a joint's faces are the slice
+        # order[unit_start[j]:unit_start[j + 1]].
+        self.num_units = skel.num_joints
+        self.face_unit = self.face_joint
+        self.order = np.argsort(self.face_unit, kind="stable")
+        counts = np.bincount(self.face_unit, minlength=self.num_units)
+        self.unit_start = np.concatenate([[0], np.cumsum(counts)])
         self._sorted_faces = self.faces[self.order]
         areas = face_areas(character.vertices, self.faces)
         # Degenerate faces have no normal or circumcircle: they never collide.
@@ -93,7 +97,7 @@ class CollisionModel:
                             shape=(nf, nv))
         share = sp.triu(inc @ inc.T, k=1).tocoo()
         i, j = share.row.astype(np.int64), share.col.astype(np.int64)
-        keep = self.allowed[self.face_part[i], self.face_part[j]]
+        keep = self.allowed[self.face_unit[i], self.face_unit[j]]
         return i[keep] * nf + j[keep]
 
     def is_rest_pair(self, pairs: np.ndarray) -> np.ndarray:
@@ -112,10 +116,10 @@ class CollisionModel:
         # Degenerate faces get an empty box so they meet nothing.
         lo[~self._valid_sorted] = np.inf
         hi[~self._valid_sorted] = -np.inf
-        starts = self.part_start
+        starts = self.unit_start
         nonempty = np.flatnonzero(np.diff(starts) > 0)
-        plo = np.full((self.num_parts, 3), np.inf)
-        phi = np.full((self.num_parts, 3), -np.inf)
+        plo = np.full((self.num_units, 3), np.inf)
+        phi = np.full((self.num_units, 3), -np.inf)
         plo[nonempty] = np.minimum.reduceat(lo, starts[nonempty], axis=0)
         phi[nonempty] = np.maximum.reduceat(hi, starts[nonempty], axis=0)
         overlap = np.all((plo[:, None] <= phi[None]) & (phi[:, None] >= plo[None]), axis=-1)
@@ -140,16 +144,28 @@ class CollisionModel:
         j = self.order[np.concatenate(out_b)]
         return np.stack([np.minimum(i, j), np.maximum(i, j)], axis=-1)
 
-    def _detect(self, vertices: np.ndarray, filter_rest: bool = True) -> np.ndarray:
+    def detect(self, vertices: np.ndarray, filter_rest: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Broad and narrow phase together.
+
+        Returns:
+            candidates: allowed face pairs with overlapping boxes, without the rest-contact pairs, ``i < j``,
+                sorted. (C, 2)
+            hit: which candidates intersect. (C,) bool
+        """
+        vertices = np.asarray(vertices, dtype=np.float64)
         cand = self.candidate_pairs(vertices)
         if filter_rest:
             cand = cand[~self.is_rest_pair(cand)]
+        cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
         if cand.shape[0] == 0:
-            return cand
+            return cand, np.zeros(0, dtype=bool)
         f = self.faces
         hit = triangles_intersect(vertices[f[cand[:, 0]]], vertices[f[cand[:, 1]]])
-        pairs = cand[hit]
-        return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+        return cand, hit
+
+    def _detect(self, vertices: np.ndarray, filter_rest: bool = True) -> np.ndarray:
+        cand, hit = self.detect(vertices, filter_rest)
+        return cand[hit]
 
     def colliding_pairs(self, vertices: np.ndarray) -> np.ndarray:
         """Face pairs that intersect and are penalised (allowed parts, not touching at rest).
@@ -172,7 +188,7 @@ class CollisionModel:
         ids = np.flatnonzero(self.valid) if faces_subset is None else np.asarray(faces_subset)
         ids = ids[self.valid[ids]]
         lo, hi = face_boxes(vertices, self.faces[ids])
-        part = self.face_part[ids]
+        part = self.face_unit[ids]
         found = []
         for s in range(0, ids.size, block):
             e = min(s + block, ids.size)

@@ -35,10 +35,12 @@ from .kinematics import FramePose
 from .parts import default_variable_joints
 from .penalty import PenaltyPlan
 
-DEFAULT_SIGMA = 0.05
+DEFAULT_SIGMA = 0.01
 DEFAULT_TEMPORAL_WEIGHT = 0.5
 DEFAULT_MAX_ITER = 30
 DEFAULT_MAX_ANGLE = np.pi / 4
+_FTOL = 1e-6
+_GTOL = 1e-5
 
 
 @dataclass
@@ -83,22 +85,71 @@ class CollisionReport:
 
 
 class FaceObjective:
-    """The face-based penalty: colliding face pairs, conic field on both faces of each pair."""
+    """The face-based penalty: conic fields on both faces of each pair in the penalty's pair set.
 
-    def __init__(self, model: CollisionModel, sigma: float) -> None:
+    The pair set is chosen by ``pair_set``: "colliding" is the intersecting pairs only, literally;
+    "near" (default) adds every box-overlapping pair of the joint pairs that collide. With the colliding
+    pairs alone the solver slides the surfaces sideways out of the narrow cones into intersections of
+    faces the set does not hold (measured: re-detection after a solve found as many pairs as before, all
+    of them new); the near pairs cover the contact region, so the only way out is apart.
+    """
+
+    def __init__(self, model: CollisionModel, sigma: float, pair_set: str = "near",
+                 variable: np.ndarray | None = None) -> None:
+        if pair_set not in ("near", "colliding"):
+            raise InvalidDataError(f"pair_set must be 'near' or 'colliding', got {pair_set!r}")
         self.model = model
+        self.separable = separable_joint_pairs(model.character.skeleton, variable)
         self.sigma = sigma
+        self.pair_set = pair_set
         self.normaliser = float(model.num_faces)
 
-    def detect(self, vertices: np.ndarray):
-        pairs = self.model.colliding_pairs(vertices)
-        return pairs, pairs.shape[0]
+    def detect(self, vertices: np.ndarray) -> tuple[np.ndarray, int]:
+        """The penalty pairs at ``vertices`` (P, 2) and the number of colliding pairs."""
+        cand, hit = self.model.detect(vertices)
+        fj = self.model.face_joint
+        # Pairs that move rigidly together under the variables cannot be separated: leave them out.
+        movable = self.separable[fj[cand[:, 0]], fj[cand[:, 1]]]
+        cand, hit = cand[movable], hit[movable]
+        count = int(np.count_nonzero(hit))
+        if self.pair_set == "colliding" or count == 0:
+            return cand[hit], count
+        g = self.model.num_units
+        part = self.model.face_unit
+        key = part[cand[:, 0]] * g + part[cand[:, 1]]
+        colliding_parts = np.unique(key[hit])
+        return cand[np.isin(key, colliding_parts)], count
 
-    def plan(self, found) -> PenaltyPlan:
-        return PenaltyPlan(self.model.faces, found)
+    def plan(self, pairs: np.ndarray) -> PenaltyPlan:
+        return PenaltyPlan(self.model.faces, pairs)
 
     def evaluate(self, plan: PenaltyPlan, points: np.ndarray, need_grad: bool = True):
         return plan.evaluate(points, self.sigma, need_grad, local=True)
+
+
+def separable_joint_pairs(skeleton, variable: np.ndarray | None) -> np.ndarray:
+    """(J, J) bool: True when some variable joint moves one joint relative to the other, i.e. their
+    nearest variable ancestors-or-self differ. All True when ``variable`` is None."""
+    nj = skeleton.num_joints
+    if variable is None:
+        return np.ones((nj, nj), dtype=bool)
+    is_var = np.zeros(nj, dtype=bool)
+    is_var[np.asarray(variable, dtype=np.int64)] = True
+    anchor = np.full(nj, -1, dtype=np.int64)
+    for k in range(nj):
+        if is_var[k]:
+            anchor[k] = k
+        elif skeleton.parents[k] >= 0:
+            anchor[k] = anchor[skeleton.parents[k]]
+    return anchor[:, None] != anchor[None, :]
+
+
+def _union(a: np.ndarray | None, b: np.ndarray) -> np.ndarray:
+    if a is None or a.shape[0] == 0:
+        return b
+    if b.shape[0] == 0:
+        return a
+    return np.unique(np.concatenate([a, b]), axis=0)
 
 
 def skin_full(character: Character, pose: FramePose, state: dict, rest_rot: np.ndarray,
@@ -120,6 +171,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
                         temporal_weight: float = DEFAULT_TEMPORAL_WEIGHT, max_iter: int = DEFAULT_MAX_ITER,
                         max_angle: float = DEFAULT_MAX_ANGLE, neighbour_hops: int = 2,
                         rest_margin: float = 0.0, model: CollisionModel | None = None,
+                        pair_set: str = "near", carry_pairs: bool = False,
                         measure: bool = True) -> tuple[Motion, CollisionReport]:
     """Remove self-collisions of a skinned character from a motion, staying close to a reference.
 
@@ -143,6 +195,8 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
         neighbour_hops, rest_margin: see :class:`CollisionModel`.
         model: a prebuilt :class:`CollisionModel` (then joint_groups, rest_pose, excluded_pairs,
             neighbour_hops and rest_margin are ignored).
+        pair_set: which pairs the face penalty holds: "near" or "colliding" (see :class:`FaceObjective`).
+        carry_pairs: start each frame's pair set with the previous frame's.
         measure: also detect on the input and output frames for the report (not timed).
 
     Returns:
@@ -173,7 +227,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
         variable = np.unique([skel.index(v) if isinstance(v, str) else int(v) for v in variable_joints])
     sigma = DEFAULT_SIGMA if sigma is None else float(sigma)
     if method == "face":
-        objective = FaceObjective(model, sigma)
+        objective = FaceObjective(model, sigma, pair_set, variable)
     else:
         from .vertex_baseline import VertexObjective
         objective = VertexObjective(model)
@@ -198,13 +252,15 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
     bounds = [(-max_angle, max_angle)] * (3 * nv)
     delta = np.zeros((nv, 3))
     prev_correction = None
+    carried = None
     for t in range(nt):
         start = time.perf_counter()
         pose = FramePose(skel, motion.rotations[t], motion.root_positions[t], None if tr is None else tr[t],
                          variable, scale, base_world=(base_rot[t], base_pos[t]))
         joints = pose.joint_points()
         tgt = target[t]
-        temporal = prev_correction if prev_correction is not None else None
+        temporal = prev_correction
+        pairs = carried if carry_pairs else None
         for r in range(redetect):
             state = pose.forward(delta)
             x = skin_full(character, pose, state, rest_rot, rest_pos, scale)
@@ -214,21 +270,31 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
                 first_pairs[t] = count
             if count == 0 and (r > 0 or not np.any(delta)):
                 break
-            if count:
-                plan = objective.plan(found)
+            pairs = _union(pairs, found)
+            if pairs.shape[0]:
+                plan = objective.plan(pairs)
                 ids = plan.vertex_ids
                 verts = pose.vertex_points(character.skin_joints[ids], character.skin_weights[ids],
                                            character.vertices[ids], rest_rot, rest_pos, scale)
             else:
                 plan = verts = None
             fun = _make_objective(pose, joints, verts, plan, objective, tgt, temporal, lam, temporal_weight)
-            res = minimize(fun, delta.ravel(), jac=True, method="L-BFGS-B", bounds=bounds,
-                           options=dict(maxiter=max_iter, maxcor=10, ftol=1e-10, gtol=1e-9))
+            # Solve on the objective divided by its starting value, so the tolerances are relative.
+            f0 = fun(delta.ravel())[0]
+            k = 1.0 / f0 if f0 > 0 else 1.0
+
+            def scaled(x, fun=fun, k=k):
+                f, g = fun(x)
+                return f * k, g * k
+
+            res = minimize(scaled, delta.ravel(), jac=True, method="L-BFGS-B", bounds=bounds,
+                           options=dict(maxiter=max_iter, maxcor=10, ftol=_FTOL, gtol=_GTOL))
             delta = res.x.reshape(nv, 3)
             iters[t] += int(res.nit)
             evals[t] += int(res.nfev)
             if count == 0:
                 break
+        carried = pairs if pairs is not None else None
         out_rot[t] = pose.rotations_with(delta)
         state = pose.forward(delta)
         p, _ = joints.positions(state)

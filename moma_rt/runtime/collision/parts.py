@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import re
-from collections import deque
-
 import numpy as np
 import scipy.sparse as sp
 
@@ -27,6 +25,21 @@ def default_variable_joints(skeleton: Skeleton) -> np.ndarray:
     return np.flatnonzero(has_child & not_finger)
 
 
+def hand_groups(skeleton: Skeleton) -> np.ndarray:
+    """Part per joint with every finger joint in the part of its hand (nearest non-finger ancestor) and
+    every other joint its own part. (J,) int
+
+    Finger-on-finger contact is then never penalised, which suits the default variables (fingers fixed:
+    no increment could separate two fingers of one hand anyway).
+    """
+    nj = skeleton.num_joints
+    groups = np.arange(nj, dtype=np.int64)
+    for j in range(1, nj):
+        if looks_like_finger(skeleton.names[j]):
+            groups[j] = groups[skeleton.parents[j]]
+    return normalise_groups(skeleton, groups)
+
+
 def face_joints(character: Character) -> np.ndarray:
     """The joint that dominates each face: the largest sum of its three vertices' skin weights. (F,) int"""
     w = character.weight_matrix.tocsr()
@@ -35,35 +48,15 @@ def face_joints(character: Character) -> np.ndarray:
     return np.asarray(sp.csr_matrix(fw).argmax(axis=1)).reshape(-1).astype(np.int64)
 
 
-def group_graph_distances(skeleton: Skeleton, joint_groups: np.ndarray) -> np.ndarray:
-    """Hop distance between parts in the graph whose edges join the groups of a joint and its parent.
-
-    Args:
-        skeleton: the hierarchy.
-        joint_groups: part id per joint, 0..G-1. (J,) int
-
-    Returns:
-        (G, G) int distances; unreachable pairs get a large number.
-    """
-    g = int(joint_groups.max()) + 1
-    adj: list[set[int]] = [set() for _ in range(g)]
-    for j in range(1, skeleton.num_joints):
-        a, b = int(joint_groups[j]), int(joint_groups[skeleton.parents[j]])
-        if a != b:
-            adj[a].add(b)
-            adj[b].add(a)
-    big = 1 << 20
-    dist = np.full((g, g), big, dtype=np.int64)
-    for s in range(g):
-        dist[s, s] = 0
-        todo = deque([s])
-        while todo:
-            u = todo.popleft()
-            for v in adj[u]:
-                if dist[s, v] == big:
-                    dist[s, v] = dist[s, u] + 1
-                    todo.append(v)
-    return dist
+def joint_distances(skeleton: Skeleton) -> np.ndarray:
+    """Hop distance between joints in the skeleton tree. (J, J) int"""
+    nj = skeleton.num_joints
+    anc = skeleton.ancestor_matrix  # anc[a, j]: a is j or an ancestor of j
+    depth = skeleton.depth
+    # Distance = depth(a) + depth(b) - 2 depth(lowest common ancestor); the LCA is the deepest common one.
+    common = anc[:, :, None] & anc[:, None, :]  # (A, J, J): A is an ancestor-or-self of both
+    lca_depth = np.max(np.where(common, depth[:, None, None], -1), axis=0)
+    return depth[:, None] + depth[None, :] - 2 * lca_depth
 
 
 def normalise_groups(skeleton: Skeleton, joint_groups) -> np.ndarray:
@@ -78,26 +71,32 @@ def normalise_groups(skeleton: Skeleton, joint_groups) -> np.ndarray:
     return ids.astype(np.int64)
 
 
-def allowed_part_pairs(skeleton: Skeleton, joint_groups: np.ndarray, neighbour_hops: int = 2,
-                       excluded_pairs=None) -> np.ndarray:
-    """Which part pairs may be penalised: not the same part, not within ``neighbour_hops`` in the part
-    graph, and not listed by the user.
+def allowed_joint_pairs(skeleton: Skeleton, joint_groups: np.ndarray, neighbour_hops: int = 2,
+                        excluded_pairs=None) -> np.ndarray:
+    """Which pairs of (dominant) joints may be penalised: joints of different parts, more than
+    ``neighbour_hops`` apart in the skeleton, and not listed by the user.
+
+    Kinematic neighbours are judged on the joints, not the parts, so coarse parts (a whole arm, the
+    torso) still let an arm be penalised against the torso, while the faces either side of a joint never
+    are.
 
     Args:
         skeleton: the hierarchy.
         joint_groups: consecutive part id per joint. (J,) int
-        neighbour_hops: 1 excludes parent/child parts only; 2 (default) also grandparents and siblings.
-        excluded_pairs: pairs of joint names, joint indices or part ids that are never penalised; a
-            joint is replaced by its part.
+        neighbour_hops: 1 excludes parent/child only; 2 (default) also grandparents and siblings.
+        excluded_pairs: pairs of joints (names or indices) never penalised; every joint of the first's part
+            against every joint of the second's.
 
     Returns:
-        (G, G) bool, symmetric, False on the diagonal.
+        (J, J) bool, symmetric, False on the diagonal.
     """
-    dist = group_graph_distances(skeleton, joint_groups)
-    allowed = dist > neighbour_hops
+    allowed = joint_distances(skeleton) > neighbour_hops
+    allowed &= joint_groups[:, None] != joint_groups[None, :]
     for a, b in excluded_pairs or ():
         pa, pb = _part_of(skeleton, joint_groups, a), _part_of(skeleton, joint_groups, b)
-        allowed[pa, pb] = allowed[pb, pa] = False
+        ja, jb = joint_groups == pa, joint_groups == pb
+        allowed[np.ix_(ja, jb)] = False
+        allowed[np.ix_(jb, ja)] = False
     np.fill_diagonal(allowed, False)
     return allowed
 

@@ -156,11 +156,14 @@ class PenaltyPlan:
     """The index bookkeeping of one fixed pair set, built once per solve and evaluated many times.
 
     Vertices are addressed through a compact local numbering, so an evaluation touches only the vertices
-    of the faces in the pairs.
+    of the faces in the pairs. An (intruder vertex, receiver face) combination that several pairs share
+    (a vertex belongs to several faces) is evaluated once and counted with its multiplicity, which gives
+    exactly the sum over pairs of the formula.
 
     Attributes:
         vertex_ids: the mesh vertices involved. (S,) int
-        num_evaluations: intruder-receiver evaluations, 6 per pair.
+        num_pairs: pairs in the set.
+        num_evaluations: distinct intruder-receiver combinations evaluated.
     """
 
     def __init__(self, faces: np.ndarray, pairs: np.ndarray) -> None:
@@ -170,11 +173,15 @@ class PenaltyPlan:
         corner_ids = np.asarray(faces)[recv_faces]  # (R, 3) mesh vertex ids
         self.vertex_ids, local = np.unique(corner_ids, return_inverse=True)
         self.receiver_corners = local.reshape(-1, 3)  # (R, 3) local vertex ids
-        # Evaluation e: corner k of face pairs[p, side] against receiver pairs[p, 1 - side].
+        # Evaluation: corner k of face pairs[p, side] against receiver pairs[p, 1 - side].
         intr = np.concatenate([recv_local[:, 0], recv_local[:, 1]])
-        recv = np.concatenate([recv_local[:, 1], recv_local[:, 0]])
-        self.eval_vertex = self.receiver_corners[intr].reshape(-1)  # (6P,) local vertex ids
-        self.eval_receiver = np.repeat(recv, 3)  # (6P,) local receiver ids
+        recv = np.repeat(np.concatenate([recv_local[:, 1], recv_local[:, 0]]), 3)
+        vert = self.receiver_corners[intr].reshape(-1)
+        nrec = max(recv_faces.shape[0], 1)
+        combo, count = np.unique(vert * nrec + recv, return_counts=True)
+        self.eval_vertex = combo // nrec
+        self.eval_receiver = combo % nrec
+        self.eval_count = count.astype(np.float64)
         self.num_pairs = pairs.shape[0]
         self.num_evaluations = self.eval_vertex.shape[0]
 
@@ -192,18 +199,19 @@ class PenaltyPlan:
         r = self.eval_receiver
         phi, grads = field_terms(x[self.eval_vertex], fr["centre"][r], fr["normal"][r], fr["radius"][r],
                                  sigma, need_grad)
-        xi = float(np.dot(phi, phi))
+        xi = float(np.dot(phi * self.eval_count, phi))
         if not need_grad:
             return xi, None
+        cnt = self.eval_count
         g_v, g_centre_e, g_normal_e, g_radius_e = grads
         nrec = rc.shape[0]
-        g_centre = _scatter(r, g_centre_e, nrec)
-        g_normal = _scatter(r, g_normal_e, nrec)
-        g_radius = np.bincount(r, weights=g_radius_e, minlength=nrec)
+        g_centre = _scatter(r, g_centre_e * cnt[:, None], nrec)
+        g_normal = _scatter(r, g_normal_e * cnt[:, None], nrec)
+        g_radius = np.bincount(r, weights=g_radius_e * cnt, minlength=nrec)
         g_a, g_b, g_c = receiver_backward(fr, g_centre, g_normal, g_radius)
         ns = x.shape[0]
         idx = np.concatenate([self.eval_vertex, rc[:, 0], rc[:, 1], rc[:, 2]])
-        g_local = _scatter(idx, np.concatenate([g_v, g_a, g_b, g_c]), ns)
+        g_local = _scatter(idx, np.concatenate([g_v * cnt[:, None], g_a, g_b, g_c]), ns)
         if local:
             return xi, g_local
         g = np.zeros_like(vertices)
