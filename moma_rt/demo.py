@@ -86,9 +86,9 @@ def _capsule_table() -> list[tuple[str, np.ndarray, np.ndarray, float, float, in
     return caps
 
 
-BLEND = 0.25
+BLEND = 0.25  # fraction of a capsule's length over which its weight blends with the neighbouring joint
 ARM_TWIST = 90.0  # degrees of inward upper-arm rotation at the front of the swing
-ELBOW_FLEX = 70.0  # extra elbow flexion at the front of the swing  # fraction of a capsule's length over which its weight blends with the neighbouring joint
+ELBOW_FLEX = 70.0  # extra elbow flexion at the front of the swing
 
 
 def _capsule(a: np.ndarray, b: np.ndarray, r0: float, r1: float, sides: int, cap_rings: int = 3,

@@ -41,7 +41,7 @@ __all__ = ["read_gltf_character", "read_gltf_motion", "list_gltf_clips", "write_
 
 DEFAULT_FPS = 30
 TRANSLATION_TOLERANCE = 1e-5  # of the skeleton's height: below it, joint translations count as rest
-MAX_FRAMES = 1_000_000
+MAX_FRAMES = 200_000  # about 1.9 h at 30 fps; longer spans are corrupt key times, not clips
 FRAME_CHUNK = 2048  # frames sampled per block, bounding memory on long clips
 INTERPOLATIONS = ("LINEAR", "STEP", "CUBICSPLINE")
 PATH_WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
@@ -418,7 +418,7 @@ def _channels(doc: GltfDoc, a: int) -> list[_Channel]:
         target = get(ch, "target")
         path = get(target, "path")
         node = get(target, "node")
-        if path not in PATH_WIDTH or node is None:
+        if not isinstance(path, str) or path not in PATH_WIDTH or node is None:
             continue  # morph weights, or an extension's target
         node = doc.index(node, len(doc.nodes), f"{where}.target.node")
         s = doc.index(get(ch, "sampler"), len(samplers), f"{where}.sampler")

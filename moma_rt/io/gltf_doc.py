@@ -13,7 +13,6 @@ import base64
 import binascii
 import json
 import struct
-import warnings
 from pathlib import Path
 from urllib.parse import unquote
 
@@ -456,11 +455,29 @@ def trs_matrix(t: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def polar_rotation(m: np.ndarray) -> np.ndarray:
-    """Nearest proper rotation to each 3x3 (polar decomposition via SVD). (..., 3, 3) -> (..., 3, 3)
+    """Nearest proper rotation to each 3x3: the rotation of its polar decomposition. (..., 3, 3) -> (..., 3, 3)
 
-    A mirroring matrix (negative determinant) gets the rotation of its mirror image through the axis of
-    least stretch, so the result is always a proper rotation.
+    For the usual ``R @ diag(s)`` with positive scales the polar rotation is the matrix with normalised
+    columns, which is cheap; only sheared or mirrored matrices take the SVD. A mirroring matrix gets the
+    rotation of its mirror image through the axis of least stretch, so the result is always proper.
     """
+    m = np.asarray(m, dtype=np.float64)
+    c = np.moveaxis(m, -1, 0)  # the three columns, each (..., 3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = c / np.linalg.norm(c, axis=-1, keepdims=True)
+    dots = [np.sum(c[i] * c[k], axis=-1) for i, k in ((0, 1), (0, 2), (1, 2))]
+    det = np.sum(c[0] * np.cross(c[1], c[2]), axis=-1)
+    with np.errstate(invalid="ignore"):
+        fine = (np.abs(dots[0]) < 1e-10) & (np.abs(dots[1]) < 1e-10) & (np.abs(dots[2]) < 1e-10) & (det > 0)
+    out = np.moveaxis(c, 0, -1)
+    if np.all(fine):
+        return out
+    out = np.where(fine[..., None, None], out, 0.0)
+    out[~fine] = _svd_polar(m[~fine])
+    return out
+
+
+def _svd_polar(m: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd(m)
     d = np.sign(np.linalg.det(u @ vt))
     d = np.where(d == 0, 1.0, d)

@@ -25,12 +25,12 @@ import numpy as np
 
 from .. import quat
 from ..character import Character
-from ..errors import InvalidDataError
+from ..errors import InvalidDataError, MomaError
 from ..motion import Motion
 from .atomic import atomic_path
 from .gltf import clip_names, load_rig, reading
-from .gltf_doc import ACCESSOR_SHAPES, CHUNK_BIN, CHUNK_JSON, COMPONENT_DTYPES, GLB_MAGIC, GltfDoc, data_uri_mime, decode_data_uri, decompose, \
-    get, rigid_inverse
+from .gltf_doc import (ACCESSOR_SHAPES, CHUNK_BIN, CHUNK_JSON, COMPONENT_DTYPES, GLB_MAGIC, GltfDoc, data_uri_mime,
+                       decode_data_uri, decompose, get, rigid_inverse)
 
 FLOAT, UINT8, UINT16, UINT32 = 5126, 5121, 5123, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -60,13 +60,15 @@ def write_glb(character: Character, motion: Motion, path: str | Path, clip_name:
         raise InvalidDataError("the motion has no frames", path=path)
     name = clip_name or motion.name or "retargeted"
     source = character.source_path
-    if source and Path(source).suffix.lower() in (".glb", ".gltf"):
-        with reading(source):
-            doc, blob = _from_source(character, motion, name)
-    else:
-        doc, blob = _from_scratch(character, motion, name)
     try:
+        if source and Path(source).suffix.lower() in (".glb", ".gltf"):
+            with reading(source):
+                doc, blob = _from_source(character, motion, name)
+        else:
+            doc, blob = _from_scratch(character, motion, name)
         data = pack_glb(doc, blob)
+    except MomaError as e:
+        raise e.with_path(path)
     except ValueError as e:  # json refuses NaN
         raise InvalidDataError(f"cannot write non-finite values ({e})", path=path) from None
     with atomic_path(path) as tmp:
