@@ -133,6 +133,9 @@ def resample(motion: Motion, fps: float) -> Motion:
         raise InvalidDataError(f"target fps must be positive, got {fps}")
     if abs(fps - motion.fps) < 1e-9 * max(fps, 1.0):
         return motion
+    if abs(fps - motion.fps) < 1e-5 * fps:
+        # Files that store 1/30 s as 0.0333333 read as 30.00003 fps: relabel rather than resample.
+        return replace(motion, fps=float(fps))
     t = sample_times(motion.num_frames, motion.fps, fps)
     rot = interpolate_frames(motion.rotations, t, rotations=True)
     pos = interpolate_frames(motion.root_positions, t, rotations=False)

@@ -1,0 +1,99 @@
+"""The ONNX contract: the one place the torch exporter and the onnxruntime runtime agree on.
+
+| name                   | dtype, shape          | meaning                                                      |
+|------------------------|-----------------------|--------------------------------------------------------------|
+| input  rotations       | float32 [B, W, S, 4]  | source rotations per slot, canonical and heading-free,       |
+|                        |                       | (w, x, y, z); zeros where unobserved                         |
+| input  source_mask     | float32 [B, W, S]     | 1 where a token is observed                                  |
+| input  target_static   | float32 [B, S, 4]     | target rest offset / height (xyz), presence bit              |
+| output rotations_out   | float32 [B, W, S, 4]  | unit quaternions for every slot                              |
+
+B is dynamic; W is dynamic up to ``window``. Metadata (``metadata_props``, all strings) under the keys
+below; the runtime refuses a model whose ``contract_version`` it does not know.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+from .errors import ModelError
+from .slots import SlotSet
+
+CONTRACT_VERSION = "1"
+SUPPORTED_CONTRACTS = ("1",)
+
+INPUT_ROTATIONS = "rotations"
+INPUT_SOURCE_MASK = "source_mask"
+INPUT_TARGET_STATIC = "target_static"
+OUTPUT_ROTATIONS = "rotations_out"
+INPUT_NAMES = (INPUT_ROTATIONS, INPUT_SOURCE_MASK, INPUT_TARGET_STATIC)
+OUTPUT_NAMES = (OUTPUT_ROTATIONS,)
+
+KEY_CONTRACT = "moma.contract_version"
+KEY_SLOTS = "moma.slots"            # the slot set JSON (names, parents, canonical positions, ...)
+KEY_WINDOW = "moma.window"          # frames per window (int)
+KEY_FPS = "moma.fps"                # frame rate the network runs at (float)
+KEY_QUAT_ORDER = "moma.quaternion_order"  # "wxyz"
+KEY_ATTENTION = "moma.attention"    # "full" or "factorized"
+KEY_TRAINING = "moma.training"      # JSON summary: data, clips, characters, split, metrics, licences
+KEY_KEEP_OBSERVED = "moma.keep_observed"  # "1": observed slots keep their input rotation by default
+KEY_FEATURES = "moma.features"      # feature convention: "canonical-heading-free-v1"
+
+FEATURES = "canonical-heading-free-v1"
+REQUIRED_KEYS = (KEY_CONTRACT, KEY_SLOTS, KEY_WINDOW, KEY_FPS, KEY_QUAT_ORDER, KEY_ATTENTION, KEY_FEATURES)
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a model's metadata says about it."""
+
+    contract_version: str
+    slots: SlotSet
+    window: int
+    fps: float
+    attention: str
+    keep_observed: bool
+    training: dict
+
+    def to_metadata(self) -> dict[str, str]:
+        return {
+            KEY_CONTRACT: self.contract_version,
+            KEY_SLOTS: self.slots.to_json(),
+            KEY_WINDOW: str(int(self.window)),
+            KEY_FPS: repr(float(self.fps)),
+            KEY_QUAT_ORDER: "wxyz",
+            KEY_ATTENTION: self.attention,
+            KEY_TRAINING: json.dumps(self.training, separators=(",", ":")),
+            KEY_KEEP_OBSERVED: "1" if self.keep_observed else "0",
+            KEY_FEATURES: FEATURES,
+        }
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, str], source: str = "model") -> "ModelInfo":
+        """Validate and read metadata; a ModelError names what is missing or unknown."""
+        missing = [k for k in REQUIRED_KEYS if k not in meta]
+        if missing:
+            raise ModelError(f"not a moma-rt model: metadata lacks {', '.join(missing)}", path=source)
+        version = meta[KEY_CONTRACT]
+        if version not in SUPPORTED_CONTRACTS:
+            raise ModelError(f"model contract version {version!r} is not supported by this moma-rt "
+                             f"(supports {', '.join(SUPPORTED_CONTRACTS)}); upgrade moma-rt or re-export",
+                             path=source)
+        if meta[KEY_QUAT_ORDER] != "wxyz":
+            raise ModelError(f"unsupported quaternion order {meta[KEY_QUAT_ORDER]!r}", path=source)
+        if meta[KEY_FEATURES] != FEATURES:
+            raise ModelError(f"unsupported feature convention {meta[KEY_FEATURES]!r}", path=source)
+        try:
+            slots = SlotSet.from_json(meta[KEY_SLOTS], "model slot list")
+            window = int(meta[KEY_WINDOW])
+            fps = float(meta[KEY_FPS])
+            training = json.loads(meta.get(KEY_TRAINING, "{}"))
+        except (ValueError, json.JSONDecodeError) as exc:
+            raise ModelError(f"malformed model metadata: {exc}", path=source) from None
+        except Exception as exc:  # MappingError from a bad slot list
+            raise ModelError(f"malformed slot list in model metadata: {exc}", path=source) from None
+        if window < 1 or not fps > 0:
+            raise ModelError(f"bad window {window} or fps {fps} in model metadata", path=source)
+        return cls(version, slots, window, fps, meta[KEY_ATTENTION], meta.get(KEY_KEEP_OBSERVED, "1") == "1",
+                   training)

@@ -1,0 +1,280 @@
+"""The training loop and the ``moma-train`` CLI.
+
+    moma-train --config models/train_config.json --out runs/default          # start, or resume if there
+    moma-train --config tests/tiny_config.json --out /tmp/tiny --max-steps 20
+
+Runs on the CPU. Checkpoints (``checkpoint.pt``, plus ``best.pt`` by validation loss) are written every
+``checkpoint_minutes`` and at the end; a run restarted with the same ``--out`` resumes from its checkpoint.
+The log is ``train.log`` (one JSON object per line) in the run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..paths import data_dir
+from ..slots import default_slots
+from .batches import Batch, MaskConfig, Sampler
+from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
+from .model import MaskedPoseAutoencoder, ModelConfig
+
+
+@dataclass
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    masks: MaskConfig = field(default_factory=MaskConfig)
+    fps: float = 30.0
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 200
+    max_steps: int = 20000
+    max_minutes: float = 110.0
+    rotation_weight: float = 0.5
+    grad_clip: float = 1.0
+    checkpoint_minutes: float = 5.0
+    validate_every: int = 250
+    validation_batches: int = 8
+    seed: int = 0
+    threads: int = 2
+    group_weights: dict = field(default_factory=lambda: {"bandai": 0.45, "gltf": 0.25, "reactidle": 0.1,
+                                                         "deepmimic": 0.12, "creatures": 0.05, "cmu": 0.03})
+    limit_per_group: int | None = None
+    split: str | None = None  # a split file; None: models/split_v1.json
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        model = ModelConfig.from_dict(d.pop("model", {}))
+        masks = MaskConfig(**d.pop("masks", {}))
+        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        return cls(model=model, masks=masks, **known)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrainConfig":
+        return cls.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Losses
+
+def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotate v (..., 3) by unit q (..., 4), (w, x, y, z)."""
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def fk_positions(rotations: torch.Tensor, bones: torch.Tensor, bone_slot: torch.Tensor,
+                 path: torch.Tensor) -> torch.Tensor:
+    """Target joint positions relative to the hips, in height units, from slot rotations.
+
+    rotations (B, W, S, 4), bones (B, J, 3), bone_slot (B, J), path (B, J, J) -> (B, W, J, 3)
+    """
+    b, w = rotations.shape[:2]
+    idx = bone_slot[:, None, :, None].expand(b, w, bone_slot.shape[1], 4)
+    per_bone = torch.gather(rotations, 2, idx)
+    vec = quat_rotate(per_bone, bones[:, None].expand(b, w, -1, -1))
+    return torch.einsum("bij,bwjc->bwic", path, vec)
+
+
+def losses(pred: torch.Tensor, batch: dict[str, torch.Tensor], rotation_weight: float) -> dict[str, torch.Tensor]:
+    """FK position MSE (height-normalised) on the target's joints plus a rotation term on its slots."""
+    p_pred = fk_positions(pred, batch["bones"], batch["bone_slot"], batch["path"])
+    p_true = fk_positions(batch["truth"], batch["bones"], batch["bone_slot"], batch["path"])
+    jw = batch["joint_weight"][:, None, :]
+    pos = (((p_pred - p_true) ** 2).sum(-1) * jw).sum() / (jw.sum() * pred.shape[1]).clamp(min=1.0)
+    # Twist about a bone moves no joint, so FK alone leaves it free: compare rotations too.
+    dot = (pred * batch["truth"]).sum(-1).abs().clamp(max=1.0)
+    sw = batch["slot_weight"][:, None, :]
+    rot = ((1.0 - dot) * sw).sum() / (sw.sum() * pred.shape[1]).clamp(min=1.0)
+    return {"position": pos, "rotation": rot, "total": pos + rotation_weight * rot}
+
+
+def to_torch(batch: Batch) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.__dict__.items()}
+
+
+# --------------------------------------------------------------------------------------------------------
+# The loop
+
+def prepare_dataset(cfg: TrainConfig, data: Path, cache_dir: Path, log) -> Dataset:
+    split = Split.load(cfg.split) if cfg.split else default_split()
+    import hashlib
+    key = hashlib.sha1(json.dumps([split.to_dict(), cfg.fps, cfg.limit_per_group], sort_keys=True).encode()).hexdigest()[:10]
+    cache = cache_dir / f"dataset_{key}.npz"
+    if cache.exists():
+        log(f"dataset: cached {cache}")
+        ds = load_dataset(cache)
+        ds.split = split
+        return ds
+    log(f"dataset: reading {data}")
+    ds = build_dataset(data, cfg.fps, split, limit_per_group=cfg.limit_per_group, log=log)
+    save_dataset(ds, cache)
+    return ds
+
+
+def lr_at(step: int, cfg: TrainConfig, minutes: float = 0.0) -> float:
+    """Linear warm-up, then a cosine decay driven by whichever budget (steps or minutes) runs out first."""
+    if step < cfg.warmup_steps:
+        return cfg.learning_rate * (step + 1) / cfg.warmup_steps
+    progress = max((step - cfg.warmup_steps) / max(1, cfg.max_steps - cfg.warmup_steps),
+                   minutes / max(cfg.max_minutes, 1e-9))
+    progress = min(1.0, progress)
+    return cfg.learning_rate * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_steps: int | None = None) -> Path:
+    """Train (or resume) into ``out``; returns the path of the final checkpoint."""
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    data = Path(data or data_dir())
+    logfile = open(out / "train.log", "a", encoding="utf-8")
+
+    def record(**kw):
+        logfile.write(json.dumps(kw) + "\n")
+        logfile.flush()
+
+    ds = prepare_dataset(cfg, data, out / "cache", log)
+    summary = ds.summary()
+    log(f"dataset: {summary['clips_train']} train clips ({summary['frames_train']} frames), "
+        f"{summary['clips_held_out']} held-out; {len(summary['characters_train'])} train characters")
+    slots = default_slots()
+    cfg.model.num_slots = slots.num_slots
+    model = MaskedPoseAutoencoder(cfg.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    step, best, elapsed_before = 0, float("inf"), 0.0
+    ckpt_path = out / "checkpoint.pt"
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        step, best = ck["step"], ck.get("best_validation", float("inf"))
+        elapsed_before = ck.get("train_seconds", 0.0)
+        log(f"resumed from step {step}")
+    train_sampler = Sampler(ds, cfg.model.window, cfg.masks, False, cfg.group_weights, cfg.seed + step)
+    val_sampler = Sampler(ds, cfg.model.window, cfg.masks, True, None, 12345)
+    val_batches = [to_torch(val_sampler.sample(cfg.batch_size)) for _ in range(cfg.validation_batches)]
+    log(f"model: {model.num_parameters()} parameters, attention {cfg.model.attention}, "
+        f"d {cfg.model.d_model}, layers {cfg.model.layers}, window {cfg.model.window}")
+    limit = min(cfg.max_steps, max_steps) if max_steps else cfg.max_steps
+    start = time.time()
+    last_ckpt = time.time()
+
+    def save(path: Path, val: float | None):
+        meta = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                "config": cfg.to_dict(), "model_config": cfg.model.to_dict(), "slots": slots.to_json(),
+                "data_summary": summary, "split": ds.split.to_dict(), "best_validation": best,
+                "validation": val, "train_seconds": elapsed_before + time.time() - start}
+        tmp = path.with_suffix(".tmp")
+        torch.save(meta, tmp)
+        os.replace(tmp, path)
+
+    val = None
+    while step < limit:
+        if (time.time() - start + elapsed_before) / 60.0 > cfg.max_minutes:
+            log(f"time limit of {cfg.max_minutes} minutes reached")
+            break
+        minutes = (time.time() - start + elapsed_before) / 60.0
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, cfg, minutes)
+        batch = to_torch(train_sampler.sample(cfg.batch_size))
+        model.train()
+        pred = model(batch["rotations"], batch["source_mask"], batch["target_static"])
+        loss = losses(pred, batch, cfg.rotation_weight)
+        opt.zero_grad(set_to_none=True)
+        loss["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        step += 1
+        if step % 25 == 0:
+            record(step=step, lr=opt.param_groups[0]["lr"], **{k: float(v) for k, v in loss.items()},
+                   seconds=round(elapsed_before + time.time() - start, 1))
+        if step % cfg.validate_every == 0 or step == limit:
+            val = validate(model, val_batches, cfg.rotation_weight)
+            record(step=step, validation=val)
+            log(f"step {step}: train {float(loss['total']):.5f} (pos {float(loss['position']):.5f}), "
+                f"validation {val['total']:.5f} (pos {val['position']:.5f}), "
+                f"{(time.time() - start) / 60:.1f} min")
+            if val["total"] < best:
+                best = val["total"]
+                save(out / "best.pt", val)
+        if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
+            save(ckpt_path, val)
+            last_ckpt = time.time()
+    if val is None or step % cfg.validate_every:
+        val = validate(model, val_batches, cfg.rotation_weight)
+        if val["total"] < best:
+            best = val["total"]
+            save(out / "best.pt", val)
+    save(ckpt_path, val)
+    log(f"done at step {step}; validation {val['total']:.5f}, best {best:.5f}")
+    logfile.close()
+    return ckpt_path
+
+
+@torch.no_grad()
+def validate(model: MaskedPoseAutoencoder, batches: list[dict], rotation_weight: float) -> dict[str, float]:
+    model.eval()
+    acc: dict[str, float] = {}
+    for b in batches:
+        pred = model(b["rotations"], b["source_mask"], b["target_static"])
+        for k, v in losses(pred, b, rotation_weight).items():
+            acc[k] = acc.get(k, 0.0) + float(v) / len(batches)
+    return acc
+
+
+def load_checkpoint(path: str | Path) -> tuple[MaskedPoseAutoencoder, dict]:
+    """The model (eval mode) and the checkpoint dictionary."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    model = MaskedPoseAutoencoder(ModelConfig.from_dict(ck["model_config"]))
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, ck
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="moma-train", description="Train the MoMa masked pose auto-encoder on the CPU.")
+    p.add_argument("--config", default=str(Path(__file__).resolve().parents[2] / "models" / "train_config.json"),
+                   help="training configuration JSON (default: models/train_config.json)")
+    p.add_argument("--out", default="runs/default", help="run folder: checkpoints, log, data cache")
+    p.add_argument("--data", default=None, help="data folder (default: $MOMA_DATA or ../shared/data)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after this many minutes")
+    args = p.parse_args(argv)
+    from ..errors import MomaError
+    try:
+        cfg = TrainConfig.load(args.config)
+    except (OSError, json.JSONDecodeError, TypeError) as exc:
+        print(f"moma-train: cannot read config {args.config}: {exc}", file=sys.stderr)
+        return 2
+    if args.max_minutes is not None:
+        cfg.max_minutes = args.max_minutes
+    data = Path(args.data) if args.data else data_dir()
+    if not data.is_dir():
+        print(f"moma-train: data folder {data} not found (set MOMA_DATA or --data)", file=sys.stderr)
+        return 2
+    try:
+        train(cfg, Path(args.out), data, max_steps=args.max_steps)
+    except MomaError as exc:
+        print(f"moma-train: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
