@@ -9,8 +9,10 @@ Per frame ``t`` (lengths divided by the character's height):
   (vertices for the vertex variant) so the term is a per-element average;
 - ``MSE``: mean over joints of the squared distance between the joint positions and the reference's, the
   reference moved so its root coincides with the frame's root (root-aligned);
-- ``TEMP``: the same mean of the change of that correction since the previous optimised frame, which keeps
-  the corrections smooth in time.
+- ``TEMP``: the same mean of the distance between this frame's correction (joint positions minus the
+  reference's) and a prediction from the previous two optimised frames, ``c1 + 0.7 (c1 - c2)`` (a damped
+  constant velocity; the previous correction alone for the second frame), which keeps the corrections
+  smooth in time.
 
 Variables are rotation-vector increments on the variable joints, each component bounded by
 ``max_angle``, warm-started from the previous frame's solution. The penalty's pair set is detected at the
@@ -30,14 +32,16 @@ from ... import quat
 from ...character import Character
 from ...errors import InvalidDataError
 from ...motion import Motion
+from ._blas import single_thread_blas
 from .detect import CollisionModel
 from .kinematics import FramePose
 from .parts import default_variable_joints
 from .penalty import PenaltyPlan
 
 DEFAULT_SIGMA = 0.01
-DEFAULT_TEMPORAL_WEIGHT = 0.5
-DEFAULT_MAX_ITER = 30
+DEFAULT_TEMPORAL_WEIGHT = 5.0
+TEMPORAL_DAMPING = 0.7
+DEFAULT_MAX_ITER = 15
 DEFAULT_MAX_ANGLE = np.pi / 4
 _FTOL = 1e-6
 _GTOL = 1e-5
@@ -202,6 +206,23 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
     Returns:
         The optimised motion (same skeleton, frames, root and translations) and a :class:`CollisionReport`.
     """
+    with single_thread_blas():
+        return _optimize(motion, character, reference=reference, lam=lam, method=method,
+                         variable_joints=variable_joints, joint_groups=joint_groups, rest_pose=rest_pose,
+                         sigma=sigma, redetect=redetect, excluded_pairs=excluded_pairs,
+                         temporal_weight=temporal_weight, max_iter=max_iter, max_angle=max_angle,
+                         neighbour_hops=neighbour_hops, rest_margin=rest_margin, model=model,
+                         pair_set=pair_set, carry_pairs=carry_pairs, measure=measure)
+
+
+def _optimize(motion: Motion, character: Character, *, reference: Motion | None = None,
+                        lam: float = 0.7, method: str = "face", variable_joints=None, joint_groups=None,
+                        rest_pose=None, sigma: float | None = None, redetect: int = 3, excluded_pairs=None,
+                        temporal_weight: float = DEFAULT_TEMPORAL_WEIGHT, max_iter: int = DEFAULT_MAX_ITER,
+                        max_angle: float = DEFAULT_MAX_ANGLE, neighbour_hops: int = 2,
+                        rest_margin: float = 0.0, model: CollisionModel | None = None,
+                        pair_set: str = "near", carry_pairs: bool = False,
+                        measure: bool = True) -> tuple[Motion, CollisionReport]:
     import os
 
     if not character.has_mesh:
@@ -230,7 +251,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
         objective = FaceObjective(model, sigma, pair_set, variable)
     else:
         from .vertex_baseline import VertexObjective
-        objective = VertexObjective(model)
+        objective = VertexObjective(model, sigma, variable)
 
     height = model.height
     scale = 1.0 / height
@@ -251,7 +272,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
     first_pairs = np.zeros(nt, dtype=np.int64)
     bounds = [(-max_angle, max_angle)] * (3 * nv)
     delta = np.zeros((nv, 3))
-    prev_correction = None
+    prev_correction = prev_prev_correction = None
     carried = None
     for t in range(nt):
         start = time.perf_counter()
@@ -259,7 +280,13 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
                          variable, scale, base_world=(base_rot[t], base_pos[t]))
         joints = pose.joint_points()
         tgt = target[t]
-        temporal = prev_correction
+        # The correction this frame is pulled toward: the previous one, moved on at a damped velocity.
+        if prev_correction is None:
+            temporal = None
+        elif prev_prev_correction is None:
+            temporal = prev_correction
+        else:
+            temporal = prev_correction + TEMPORAL_DAMPING * (prev_correction - prev_prev_correction)
         pairs = carried if carry_pairs else None
         for r in range(redetect):
             state = pose.forward(delta)
@@ -298,6 +325,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
         out_rot[t] = pose.rotations_with(delta)
         state = pose.forward(delta)
         p, _ = joints.positions(state)
+        prev_prev_correction = prev_correction
         prev_correction = p - tgt
         ms[t] = (time.perf_counter() - start) * 1e3
     result = replace(motion, rotations=out_rot)
