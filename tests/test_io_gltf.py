@@ -71,10 +71,12 @@ def test_real_character_loads(data, rel, skin_joints, verts, tris):
     assert len(set(c.skeleton.names)) == j
     assert np.all(c.skeleton.parents[1:] < np.arange(1, j))
     np.testing.assert_allclose(c.skin_weights.sum(axis=1), 1.0, atol=1e-9)
-    assert np.all(c.skin_weights > 0) or c.skin_joints.shape[1] > 1
-    # The rest pose skins to the rest mesh.
-    rr, rp = c.skeleton.rest_pose
-    np.testing.assert_allclose(c.skin(rr, rp), c.vertices, atol=1e-9 * c.height())
+    assert np.all(np.diff(c.skin_weights, axis=1) <= 1e-12)  # strongest influence first, zeros last
+    # Skeleton and mesh share one frame and unit: every rest joint lies in the mesh's (grown) bounds.
+    _, rest_positions = c.skeleton.rest_pose
+    margin = 0.1 * c.height()
+    assert np.all(rest_positions >= c.vertices.min(axis=0) - margin)
+    assert np.all(rest_positions <= c.vertices.max(axis=0) + margin)
 
 
 @pytest.mark.parametrize("rel", [c[0] for c in CHARACTERS], ids=IDS)

@@ -527,7 +527,7 @@ def read_gltf_motion(path: str | Path, clip: str | int | None = None, fps: float
             sl = slice(start, min(start + FRAME_CHUNK, count))
             g = _rigid_joint_world(doc, rig, channels, times[sl])
             rot[sl], trans[sl] = local_from_world(g, skeleton.parents)
-        rot = _continuous(rot)
+        rot = continuous_quaternions(rot)
         deviation = np.abs(trans[:, 1:] - skeleton.rest_offsets[1:]).max(initial=0.0)
         translations = trans if deviation > TRANSLATION_TOLERANCE * rig.height else None
         return Motion(skeleton, rot, trans[:, 0].copy(), float(fps), translations, clip_names(doc)[a])
@@ -559,7 +559,7 @@ def _rigid_joint_world(doc: GltfDoc, rig: GltfRig, channels: list[_Channel], t: 
     return rigid(np.stack([world[n] for n in rig.joint_nodes], axis=1))
 
 
-def _continuous(q: np.ndarray) -> np.ndarray:
+def continuous_quaternions(q: np.ndarray) -> np.ndarray:
     """Flip quaternion signs so consecutive frames stay in one hemisphere. (T, J, 4)"""
     if len(q) < 2:
         return q

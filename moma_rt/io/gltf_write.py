@@ -28,7 +28,7 @@ from ..character import Character
 from ..errors import InvalidDataError, MomaError
 from ..motion import Motion
 from .atomic import atomic_path
-from .gltf import clip_names, load_rig, reading
+from .gltf import clip_names, continuous_quaternions, load_rig, reading
 from .gltf_doc import (ACCESSOR_SHAPES, CHUNK_BIN, CHUNK_JSON, COMPONENT_DTYPES, GLB_MAGIC, GltfDoc, data_uri_mime,
                        decode_data_uri, decompose, get, rigid_inverse)
 
@@ -139,7 +139,7 @@ def _animation(blob: _Blob, name: str, fps: float, nodes: list[int], translation
     """A LINEAR animation driving ``nodes``: translations (T, J, 3), rotations wxyz (T, J, 4), scales."""
     t = translations.shape[0]
     times = blob.accessor(np.arange(t) / fps, FLOAT, "SCALAR", bounds=True)
-    rot = quat.to_xyzw(_continuous(quat.normalize(rotations)))
+    rot = quat.to_xyzw(continuous_quaternions(quat.normalize(rotations)))  # LINEAR keys slerp
     samplers, channels = [], []
     for j, node in enumerate(nodes):
         tracks = [("translation", translations[:, j], "VEC3"), ("rotation", rot[:, j], "VEC4")]
@@ -150,15 +150,6 @@ def _animation(blob: _Blob, name: str, fps: float, nodes: list[int], translation
             samplers.append({"input": times, "interpolation": "LINEAR", "output": out})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": target}})
     return {"name": name, "samplers": samplers, "channels": channels}
-
-
-def _continuous(q: np.ndarray) -> np.ndarray:
-    """Quaternion signs flipped so consecutive frames stay in one hemisphere (LINEAR keys slerp). (T, J, 4)"""
-    if len(q) < 2:
-        return q
-    flips = np.sum(q[1:] * q[:-1], axis=-1) < 0
-    sign = np.concatenate([np.ones((1,) + flips.shape[1:]), np.cumprod(np.where(flips, -1.0, 1.0), axis=0)])
-    return q * sign[..., None]
 
 
 def _world_matrices(motion: Motion) -> np.ndarray:
