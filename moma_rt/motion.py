@@ -141,3 +141,48 @@ def resample(motion: Motion, fps: float) -> Motion:
     pos = interpolate_frames(motion.root_positions, t, rotations=False)
     tr = None if motion.translations is None else interpolate_frames(motion.translations, t, rotations=False)
     return Motion(motion.skeleton, rot, pos, fps, tr, motion.name)
+
+
+def remove_joints(motion: Motion, names: list[str] | tuple[str, ...]) -> Motion:
+    """The clip on a poorer skeleton without ``names`` (the root cannot go).
+
+    Kept joints keep their world rotations exactly; a joint whose parent was removed hangs from its nearest
+    kept ancestor with the rest offset between them, so its position moves by what the removed joints'
+    rotations moved it. This is how a poorer source skeleton (protocol P1) is made from a richer clip.
+    """
+    sk = motion.skeleton
+    drop = set(names)
+    unknown = drop - set(sk.names)
+    if unknown:
+        raise InvalidDataError(f"cannot remove joints the skeleton does not have: {sorted(unknown)[:5]}")
+    if sk.names[0] in drop:
+        raise InvalidDataError("cannot remove the root joint")
+    keep = [j for j, n in enumerate(sk.names) if n not in drop]
+    new_index = {j: i for i, j in enumerate(keep)}
+    parents = []
+    for j in keep:
+        p = int(sk.parents[j])
+        while p >= 0 and p not in new_index:
+            p = int(sk.parents[p])
+        parents.append(-1 if p < 0 else new_index[p])
+    rest_rot, rest_pos = sk.rest_pose
+    offsets = np.empty((len(keep), 3))
+    rest_local = np.empty((len(keep), 4))
+    for i, j in enumerate(keep):
+        p = parents[i]
+        if p < 0:
+            offsets[i], rest_local[i] = sk.rest_offsets[j], sk.rest_rotations[j]
+        else:
+            k = keep[p]
+            offsets[i] = quat.rotate(quat.conj(rest_rot[k]), rest_pos[j] - rest_pos[k])
+            rest_local[i] = quat.mul(quat.conj(rest_rot[k]), rest_rot[j])
+    ends = [(new_index[p], o) for p, o in zip(sk.end_site_parents, sk.end_site_offsets) if p in new_index]
+    new_sk = Skeleton(tuple(sk.names[j] for j in keep), parents, offsets, rest_local,
+                      [e[0] for e in ends], np.array([e[1] for e in ends]).reshape(-1, 3))
+    world, _ = motion.fk()
+    kw = world[:, keep]
+    local = kw.copy()
+    par = np.array(parents)
+    has = par >= 0
+    local[:, has] = quat.mul(quat.conj(kw[:, par[has]]), kw[:, has])
+    return Motion(new_sk, quat.standardize(local), motion.root_positions.copy(), motion.fps, None, motion.name)

@@ -1,0 +1,80 @@
+"""``moma-rt``: small tools around the library.
+
+    moma-rt map CHARACTER_OR_CLIP [--mapping FILE]   how the joints map onto the super-skeleton
+    moma-rt info [MODEL]                             what a model's metadata says (default: bundled model)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+
+from .errors import MomaError
+
+
+def _map(args) -> int:
+    from .canonical import canonical_rig
+    from .io import load_character, load_motion
+    from .slots import map_skeleton
+
+    warnings.simplefilter("ignore", UserWarning)
+    path = args.file
+    motion = None
+    if path.lower().endswith((".glb", ".gltf")):
+        skeleton = load_character(path).skeleton
+    else:
+        motion = load_motion(path)
+        skeleton = motion.skeleton
+    mapping = map_skeleton(skeleton, overrides=args.mapping)
+    print(f"{path}: {skeleton.num_joints} joints")
+    print(mapping.report())
+    rig = canonical_rig(skeleton, mapping, motion=motion)
+    print(f"canonical T-pose: height {rig.height:.4g}, leg length {rig.leg_length:.4g} (file units); "
+          f"rest pose {'is a standing pose' if rig.rest_plausible else 'is not a standing pose'}, "
+          f"roll references from the {rig.reference_source}")
+    return 0
+
+
+def _info(args) -> int:
+    from .runtime.session import ModelSession
+
+    s = ModelSession(args.model, threads=1)
+    i = s.info
+    print(f"{s.path}")
+    print(f"contract {i.contract_version}, slots v{i.slots.version} ({i.slots.num_slots}), window {i.window}, "
+          f"{i.fps:g} fps, attention {i.attention}, observed slots kept: {i.keep_observed}")
+    t = i.training
+    if t:
+        d = t.get("data", {})
+        print(f"trained {t.get('steps')} steps on {d.get('clips_train')} clips ({d.get('frames_train')} frames); "
+              f"held out {d.get('clips_held_out')} clips")
+        for g, lic in t.get("licences", {}).items():
+            print(f"  data {g}: {lic}")
+        if t.get("non_commercial"):
+            print("  this model was trained on non-commercial data: non-commercial use only")
+    if args.json:
+        print(json.dumps(i.training, indent=1))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="moma-rt", description="moma-rt tools")
+    sub = p.add_subparsers(dest="command", required=True)
+    m = sub.add_parser("map", help="print how a rig's joints map onto the super-skeleton")
+    m.add_argument("file", help="a character (GLB/glTF) or a clip (BVH, NPZ, DeepMimic)")
+    m.add_argument("--mapping", default=None, help="override file (JSON or TOML)")
+    i = sub.add_parser("info", help="print a model's metadata")
+    i.add_argument("model", nargs="?", default=None, help="an .onnx model (default: the bundled one)")
+    i.add_argument("--json", action="store_true", help="also print the training summary as JSON")
+    args = p.parse_args(argv)
+    try:
+        return {"map": _map, "info": _info}[args.command](args)
+    except MomaError as exc:
+        print(f"moma-rt: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""The network stage: a whole clip through the model in overlapping windows, streamed in batches.
+
+Windows of the model's W frames overlap by half; they go through onnxruntime ``batch_size`` at a time and
+are cross-faded into an output buffer as they come back, so memory holds one batch of windows plus the
+output, whatever the clip's length.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import features, quat
+from ..features import WindowPlan
+from .session import ModelSession
+
+
+def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, observed: np.ndarray,
+                           target_static: np.ndarray, *, keep_observed: bool = True, batch_size: int = 16,
+                           hop: int | None = None) -> np.ndarray:
+    """Canonical per-slot rotations of the target for every frame.
+
+    Args:
+        session: the model.
+        slot_rotations: canonical source rotations at the model's frame rate (absent slots filled). (T, S, 4)
+        observed: slots the source has. (S,) bool
+        target_static: the target's static token. (S, 4)
+        keep_observed: observed slots keep their input rotation; the network fills the others.
+        batch_size: windows per onnxruntime call.
+        hop: frames between window starts (default half a window).
+
+    Returns:
+        (T, S, 4) float64 unit quaternions, heading restored.
+    """
+    t, s = slot_rotations.shape[:2]
+    hips = session.info.slots.index("hips")
+    rot, mask, yaw = features.network_input(slot_rotations, observed, hips)
+    plan = WindowPlan.for_clip(t, session.window, hop)
+    length = plan.length
+    static = np.broadcast_to(target_static.astype(np.float32), (batch_size, s, 4))
+    acc = np.zeros((t, s, 4))
+    weights = plan.weights()
+    offsets = np.arange(length)
+    for first in range(0, len(plan.starts), batch_size):
+        starts = plan.starts[first:first + batch_size]
+        idx = starts[:, None] + offsets[None]
+        out = session.run(rot[idx], mask[idx], static[: len(starts)])
+        for i, start in enumerate(starts):
+            seg = out[i].astype(np.float64)
+            sl = slice(int(start), int(start) + length)
+            sign = np.where(np.sum(acc[sl] * seg, axis=-1, keepdims=True) < 0, -1.0, 1.0)
+            acc[sl] += sign * seg * weights[first + i, :, None, None]
+    pred = quat.normalize(acc)
+    if keep_observed:
+        keep = np.asarray(observed, dtype=bool)
+        pred[:, keep] = features.remove_heading(slot_rotations, yaw)[:, keep]
+    return features.add_heading(pred, yaw)

@@ -1,0 +1,219 @@
+"""``moma_rt.Retargeter``: source clip and target character in, retargeted clip and a report out.
+
+    >>> from moma_rt import Retargeter
+    >>> result = Retargeter().retarget("walk.bvh", "hero.glb")
+    >>> result.save("hero_walk.glb")
+
+Stages, each timed in the report: read, map and canonicalise both rigs, the network (or the copy
+baseline), the root trajectory, back onto the target rig, and for skinned targets the collision optimizer.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..baseline import ground_offset, retarget_copy, same_rig, scale_root_motion
+from ..canonical import CanonicalRig, canonical_rig
+from ..character import Character
+from ..errors import MappingError, MomaError
+from ..features import target_static
+from ..io import load_character, load_motion, save_motion
+from ..motion import Motion, interpolate_frames
+from ..slots import SlotMapping, map_skeleton
+from .session import ModelSession
+
+METHODS = ("moma", "copy")
+# The shape stage needs the body to be there: without these slots a target is not a character to fix.
+KEY_SLOTS = ("hips", "upper_leg_l", "upper_leg_r")
+
+
+@dataclass
+class RetargetResult:
+    """A retargeted clip on the target character, and what happened on the way."""
+
+    motion: Motion
+    character: Character
+    report: dict = field(default_factory=dict)
+
+    def save(self, path: str | Path) -> Path:
+        """Write as BVH, GLB (the clip baked onto the target character) or NPZ, by extension; atomic."""
+        return save_motion(self.motion, path, character=self.character)
+
+
+def _mapping(skeleton, mapping) -> SlotMapping | None:
+    if mapping is None or isinstance(mapping, SlotMapping):
+        return mapping
+    return map_skeleton(skeleton, overrides=mapping)
+
+
+def joint_groups(rig: CanonicalRig) -> np.ndarray:
+    """Body-part id per joint for the collision stage: the slot group of the joint or its nearest mapped
+    ancestor (so a finger's unmapped tip joins its hand). (J,) int"""
+    sk = rig.skeleton
+    names = sorted(set(rig.slots.groups))
+    gid = {g: i for i, g in enumerate(names)}
+    out = np.full(sk.num_joints, -1, dtype=np.int64)
+    for j in range(sk.num_joints):
+        s = rig.follow_slot[j]
+        if s >= 0:
+            out[j] = gid[rig.slots.groups[s]]
+        elif sk.parents[j] >= 0:
+            out[j] = out[sk.parents[j]]
+    out[out < 0] = gid["torso"]
+    return out
+
+
+def variable_joints(rig: CanonicalRig) -> np.ndarray:
+    """Joints the optimizer may turn: mapped body joints that move something (not the hips, not fingers)."""
+    sk = rig.skeleton
+    out = []
+    for j in range(sk.num_joints):
+        s = rig.mapping.joint_slots[j]
+        if s < 0 or rig.slots.kinds[s] != "body" or rig.slots.names[s] == "hips" or not sk.children[j]:
+            continue
+        out.append(j)
+    return np.array(out, dtype=np.int64)
+
+
+class Retargeter:
+    """Retargets clips onto characters with the MoMa network (or the copy baseline) on onnxruntime.
+
+    Args:
+        model: an exported .onnx file; None loads the bundled default model. The model is loaded on the
+            first ``method="moma"`` call, so copy-only use needs none.
+        threads: onnxruntime intra-op threads (default: the cores this process may use).
+        batch_size: windows per onnxruntime call.
+    """
+
+    def __init__(self, model: str | Path | None = None, threads: int | None = None, batch_size: int = 16):
+        self._model_path = model
+        self.threads = threads
+        self.batch_size = batch_size
+        self._session: ModelSession | None = None
+
+    @property
+    def session(self) -> ModelSession:
+        if self._session is None:
+            self._session = ModelSession(self._model_path, self.threads)
+        return self._session
+
+    def retarget(self, source: Motion | str | Path, target: Character | str | Path, *, optimize: bool = True,
+                 lam: float = 0.7, method: str = "moma", mapping=None, source_mapping=None,
+                 clip: str | int | None = None, keep_observed: bool | None = None,
+                 optimizer_options: dict | None = None) -> RetargetResult:
+        """Retarget ``source`` onto ``target``.
+
+        Args:
+            source: a Motion, or a path to BVH / glTF / GLB (``clip`` picks the animation) / NPZ / DeepMimic.
+            target: a Character, or a path to a skinned glTF/GLB (or a BVH skeleton: no shape stage).
+            optimize: run the collision optimizer when the target has a mesh.
+            lam: the optimizer's collision weight λ in (0, 1); 0.7 is the paper's best.
+            method: "moma" (the network) or "copy" (copy-rotation baseline).
+            mapping: the target's slot mapping override: a JSON/TOML file, a dict or a SlotMapping.
+            source_mapping: the same for the source.
+            keep_observed: observed slots keep their source rotation (default: what the model says).
+            optimizer_options: extra keyword arguments for ``optimize_collisions``.
+        """
+        if method not in METHODS:
+            raise MomaError(f"method must be one of {METHODS}, got {method!r}")
+        if not 0.0 < lam < 1.0:
+            raise MomaError(f"lambda must lie in (0, 1), got {lam}")
+        times: dict[str, float] = {}
+        t0 = time.perf_counter()
+        motion = source if isinstance(source, Motion) else load_motion(source, clip=clip)
+        character = target if isinstance(target, Character) else load_character(target)
+        if motion.num_frames == 0:
+            raise MomaError("the source clip has no frames", path=None if isinstance(source, Motion) else source)
+        times["read"] = time.perf_counter() - t0
+
+        t1 = time.perf_counter()
+        src_map = _mapping(motion.skeleton, source_mapping)
+        tgt_map = _mapping(character.skeleton, mapping)
+        src_rig = canonical_rig(motion.skeleton, src_map, motion=motion)
+        tgt_rig = canonical_rig(character.skeleton, tgt_map)
+        missing = [s for s in KEY_SLOTS if not tgt_rig.present[tgt_rig.slots.index(s)]]
+        if missing:
+            raise MappingError(f"target {character.name!r} has no joints for {missing}; give a mapping file",
+                               path=character.source_path)
+        times["map"] = time.perf_counter() - t1
+
+        t2 = time.perf_counter()
+        if method == "copy":
+            out = retarget_copy(motion, character, source_rig=src_rig, target_rig=tgt_rig)
+            times["network"] = 0.0
+        else:
+            out, net_times, keep = self._network(motion, src_rig, tgt_rig, keep_observed)
+            times.update(net_times)
+        times["retarget"] = time.perf_counter() - t2
+
+        report: dict = {
+            "method": method, "frames": motion.num_frames, "fps": motion.fps, "source": motion.name,
+            "target": character.name,
+            "source_mapping": _mapping_report(src_rig), "target_mapping": _mapping_report(tgt_rig),
+            "source_rest": src_rig.reference_source, "leg_scale": tgt_rig.leg_length / src_rig.leg_length,
+        }
+        if method == "moma":
+            report["model"] = str(self.session.path)
+            report["keep_observed"] = keep
+        if optimize and character.has_mesh:
+            t3 = time.perf_counter()
+            out, creport = self._optimize(out, character, tgt_rig, lam, optimizer_options or {})
+            times["optimize"] = time.perf_counter() - t3
+            report["optimizer"] = creport.summary()
+            report["optimizer"]["lambda"] = lam
+        else:
+            report["optimizer"] = None if not optimize else "skipped: the target has no mesh"
+        times["total"] = time.perf_counter() - t0
+        report["seconds"] = {k: round(v, 4) for k, v in times.items()}
+        return RetargetResult(out, character, report)
+
+    def _network(self, motion: Motion, src: CanonicalRig, tgt: CanonicalRig, keep_observed: bool | None):
+        from .network import predict_slot_rotations
+
+        session = self.session
+        if session.info.slots.names != src.slots.names:
+            raise MomaError(f"the model's slot set (version {session.info.slots.version}, "
+                            f"{session.info.slots.num_slots} slots) differs from this moma-rt's "
+                            f"(version {src.slots.version}); use a matching model", path=session.path)
+        keep = session.info.keep_observed if keep_observed is None else bool(keep_observed)
+        times = {}
+        t = time.perf_counter()
+        at_rate = motion.resample(session.fps)
+        world = at_rate.fk()
+        rotations = src.slot_rotations(at_rate, world)
+        times["features"] = time.perf_counter() - t
+        t = time.perf_counter()
+        pred = predict_slot_rotations(session, rotations, src.present, target_static(tgt),
+                                      keep_observed=keep, batch_size=self.batch_size)
+        times["network"] = time.perf_counter() - t
+        t = time.perf_counter()
+        if at_rate is not motion:
+            # Back to the source's frame times: slerp between the network's frames.
+            src_times = np.arange(motion.num_frames) * (session.fps / motion.fps)
+            pred = interpolate_frames(pred, np.minimum(src_times, pred.shape[0] - 1), rotations=True)
+        full_world = motion.fk()
+        hips = src.hips_positions(motion, full_world)
+        ground = ground_offset(full_world[1], src.height)
+        hips = scale_root_motion(hips - np.array([0.0, ground, 0.0]), src, tgt)
+        out = tgt.to_motion(pred, hips, motion.fps, motion.name)
+        times["to_target"] = time.perf_counter() - t
+        return out, times, keep
+
+    def _optimize(self, motion: Motion, character: Character, rig: CanonicalRig, lam: float, options: dict):
+        from .collision import optimize_collisions
+
+        rest = (rig.canonical_rest, rig.canonical_positions)
+        kwargs = dict(lam=lam, joint_groups=joint_groups(rig), rest_pose=rest,
+                      variable_joints=variable_joints(rig))
+        kwargs.update(options)
+        return optimize_collisions(motion, character, **kwargs)
+
+
+def _mapping_report(rig: CanonicalRig) -> dict:
+    m = rig.mapping
+    return {"coverage": round(m.coverage, 4), "slots_filled": int(m.present.sum()),
+            "joints": m.as_dict(), "left_out": [n for n, s in zip(m.skeleton.names, m.joint_slots) if s < 0]}
