@@ -298,13 +298,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
             if count == 0 and (r > 0 or not np.any(delta)):
                 break
             pairs = _union(pairs, found)
-            if pairs.shape[0]:
-                plan = objective.plan(pairs)
-                ids = plan.vertex_ids
-                verts = pose.vertex_points(character.skin_joints[ids], character.skin_weights[ids],
-                                           character.vertices[ids], rest_rot, rest_pos, scale)
-            else:
-                plan = verts = None
+            plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale)
             fun = _make_objective(pose, joints, verts, plan, objective, tgt, temporal, lam, temporal_weight)
             # Solve on the objective divided by its starting value, so the tolerances are relative.
             f0 = fun(delta.ravel())[0]
@@ -336,6 +330,57 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
         after, fie_a = frame_collisions(model, character, result)
     report = CollisionReport(method, before, after, fie_b, fie_a, ms, iters, evals, dets, first_pairs, load)
     return result, report
+
+
+def _penalty_points(character: Character, pose: FramePose, objective, pairs: np.ndarray,
+                    rest_rot: np.ndarray, rest_pos: np.ndarray, scale: float):
+    """The penalty plan of a pair set and its vertices as a PointSet of the frame (None, None if empty)."""
+    if pairs is None or pairs.shape[0] == 0:
+        return None, None
+    plan = objective.plan(pairs)
+    ids = plan.vertex_ids
+    verts = pose.vertex_points(character.skin_joints[ids], character.skin_weights[ids], character.vertices[ids],
+                               rest_rot, rest_pos, scale)
+    return plan, verts
+
+
+def frame_objective(motion: Motion, character: Character, frame: int, *, method: str = "face",
+                    lam: float = 0.7, sigma: float | None = None, variable_joints=None,
+                    model: CollisionModel | None = None, temporal: np.ndarray | None = None,
+                    temporal_weight: float = DEFAULT_TEMPORAL_WEIGHT, pair_set: str = "near"):
+    """The objective the optimizer minimises for one frame, with the pair set detected at the input pose.
+
+    For tests and inspection: the same pieces as :func:`optimize_collisions` uses (reference = motion).
+
+    Args:
+        temporal: the correction the temporal term pulls toward, height units. (J, 3) or None
+
+    Returns:
+        ``fun(x) -> (value, gradient)`` over the flattened increments (3 n,), n, and the penalty pairs.
+    """
+    skel = character.skeleton
+    if model is None:
+        model = CollisionModel(character)
+    variable = default_variable_joints(skel) if variable_joints is None else np.asarray(variable_joints)
+    sigma = DEFAULT_SIGMA if sigma is None else float(sigma)
+    if method == "face":
+        objective = FaceObjective(model, sigma, pair_set, variable)
+    else:
+        from .vertex_baseline import VertexObjective
+        objective = VertexObjective(model, sigma, variable)
+    scale = 1.0 / model.height
+    rest_rot, rest_pos = skel.rest_pose
+    tr = motion.local_translations()
+    base_rot, base_pos = motion.fk()
+    pose = FramePose(skel, motion.rotations[frame], motion.root_positions[frame], None if tr is None else tr[frame],
+                     variable, scale, base_world=(base_rot[frame], base_pos[frame]))
+    joints = pose.joint_points()
+    state = pose.forward(np.zeros((variable.shape[0], 3)))
+    pairs, _ = objective.detect(skin_full(character, pose, state, rest_rot, rest_pos, scale))
+    plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale)
+    target = base_pos[frame] * scale
+    fun = _make_objective(pose, joints, verts, plan, objective, target, temporal, lam, temporal_weight)
+    return fun, variable.shape[0], pairs
 
 
 def _make_objective(pose: FramePose, joints, verts, plan, objective, target: np.ndarray,

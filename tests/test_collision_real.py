@@ -1,0 +1,155 @@
+"""The collision stage on the real skinned characters of ../shared/data (skipped without it)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import moma_rt
+from moma_rt.runtime.collision import CollisionModel, optimize_collisions
+from moma_rt.runtime.collision.optimizer import frame_objective
+from moma_rt.runtime.collision.parts import hand_groups
+from moma_rt.runtime.metrics import mse
+
+pytestmark = pytest.mark.real_data
+
+
+@lru_cache(maxsize=None)
+def _character(path: str):
+    return moma_rt.load_character(path)
+
+
+@lru_cache(maxsize=None)
+def _motion(path: str, clip: str):
+    return moma_rt.load_motion(path, clip=clip)
+
+
+@lru_cache(maxsize=None)
+def _model(path: str, hands: bool = False):
+    c = _character(path)
+    return CollisionModel(c, joint_groups=hand_groups(c.skeleton) if hands else None)
+
+
+def _skinned(data: Path) -> list[Path]:
+    files = sorted(p for p in (data / "characters").rglob("*") if p.suffix.lower() in (".glb", ".gltf"))
+    return files
+
+
+def _posed(character, motion, frames):
+    wr, wp = motion.fk()
+    return character.skin(wr[frames], wp[frames])
+
+
+def test_rest_pose_of_every_skinned_character_has_no_penalised_collision(data):
+    files = _skinned(data)
+    assert len(files) >= 10
+    raw_total = 0
+    for path in files:
+        c = _character(str(path))
+        if not c.has_mesh:
+            continue
+        model = _model(str(path))
+        assert model.colliding_pairs(c.vertices).shape[0] == 0, path.name
+        # Not vacuous: the filter has real work on some rigs (touching parts, shared vertices).
+        raw_total += model.rest_pairs.size
+    assert raw_total > 0
+
+
+def test_detection_matches_brute_force_on_real_frames(data):
+    # CesiumMan: every face, real walk frames.
+    path = str(data / "characters/khronos/CesiumMan.gltf")
+    c = _character(path)
+    m = _motion(path, "clip0")
+    model = _model(path)
+    x = _posed(c, m, [5, 20])
+    for k in range(2):
+        assert np.array_equal(model.colliding_pairs(x[k]), model.brute_force_pairs(x[k]))
+    # Xbot (49k faces): the faces of the joints that collide in its walk, against all of each other.
+    path = str(data / "characters/mixamo/Xbot.glb")
+    c = _character(path)
+    m = _motion(path, "walk")
+    model = _model(path)
+    x = _posed(c, m, [1])[0]
+    fast = model.colliding_pairs(x)
+    assert fast.shape[0] > 100
+    joints = np.unique(model.face_joint[fast])
+    subset = np.flatnonzero(np.isin(model.face_joint, joints))
+    ref = model.brute_force_pairs(x, faces_subset=subset)
+    assert np.array_equal(fast, ref)
+
+
+def test_detected_pairs_agree_with_fcl(data):
+    fcl = pytest.importorskip("fcl")
+    path = str(data / "characters/mixamo/Xbot.glb")
+    c = _character(path)
+    model = _model(path)
+    x = _posed(c, _motion(path, "walk"), [1])[0]
+    cand, hit = model.detect(x)
+    rng = np.random.default_rng(0)
+    picks = np.concatenate([rng.choice(np.flatnonzero(hit), 40, replace=False),
+                            rng.choice(np.flatnonzero(~hit), 40, replace=False)])
+
+    def obj(tri):
+        b = fcl.BVHModel()
+        b.beginModel(3, 1)
+        b.addSubModel(tri, np.array([[0, 1, 2]]))
+        b.endModel()
+        return fcl.CollisionObject(b)
+
+    f = model.faces
+    for i in picks:
+        a, b = cand[i]
+        got = fcl.collide(obj(x[f[a]]), obj(x[f[b]]), fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+        assert got == bool(hit[i])
+
+
+@pytest.mark.parametrize("rel,clip,frame", [("mixamo/Xbot.glb", "walk", 1), ("mixamo/Soldier.glb", "Walk", 3),
+                                            ("khronos/CesiumMan.gltf", "clip0", 13)])
+def test_objective_gradient_central_differences(data, rel, clip, frame):
+    path = str(data / "characters" / rel)
+    c = _character(path)
+    m = _motion(path, clip)
+    model = _model(path)
+    temporal = np.random.default_rng(1).normal(0, 0.01, (c.skeleton.num_joints, 3))
+    fun, n, pairs = frame_objective(m, c, frame, model=model, temporal=temporal)
+    assert pairs.shape[0] > 0
+    rng = np.random.default_rng(2)
+    x0 = rng.normal(0, 0.02, 3 * n)
+    f0, g = fun(x0)
+    eps = 1e-6
+    num = np.array([(fun(x0 + eps * e)[0] - fun(x0 - eps * e)[0]) / (2 * eps) for e in np.eye(3 * n)])
+    assert np.linalg.norm(num - g) / np.linalg.norm(num) < 1e-4
+
+
+def test_vertex_objective_gradient(data):
+    path = str(data / "characters/mixamo/Xbot.glb")
+    c = _character(path)
+    fun, n, pairs = frame_objective(_motion(path, "walk"), c, 1, model=_model(path), method="vertex")
+    rng = np.random.default_rng(3)
+    x0 = rng.normal(0, 0.01, 3 * n)
+    _, g = fun(x0)
+    eps = 1e-6
+    d = rng.normal(size=3 * n)
+    num = (fun(x0 + eps * d)[0] - fun(x0 - eps * d)[0]) / (2 * eps)
+    assert abs(num - g @ d) / abs(num) < 1e-4
+
+
+def test_optimizer_removes_most_collisions_on_a_real_walk(data):
+    path = str(data / "characters/mixamo/Xbot.glb")
+    c = _character(path)
+    m = _motion(path, "walk").slice(0, 6)
+    model = _model(path, hands=True)
+    out, rep = optimize_collisions(m, c, model=model)
+    assert out.num_frames == 6 and out.skeleton is m.skeleton
+    assert np.array_equal(out.root_positions, m.root_positions)
+    assert rep.collisions_before.mean() > 50
+    assert rep.fie_after.mean() < 0.5 * rep.fie_before.mean()
+    assert mse(out, m, c.height()) < 1e-3
+    # Joints that are not variable keep their input rotations (fingers, leaves).
+    fingers = [j for j, n in enumerate(c.skeleton.names) if "Index" in n]
+    assert np.allclose(out.rotations[:, fingers], m.rotations[:, fingers])
+    vout, vrep = optimize_collisions(m, c, model=model, method="vertex", redetect=1)
+    assert vrep.method == "vertex" and vout.rotations.shape == m.rotations.shape
