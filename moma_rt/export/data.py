@@ -29,7 +29,9 @@ from ..io import list_clips, load_character, load_motion
 from ..motion import Motion
 from ..slots import SlotSet, default_slots
 
-REPO_MODELS = Path(__file__).resolve().parents[2] / "models"
+from ..paths import PACKAGE_DIR
+
+MODELS_DIR = PACKAGE_DIR / "models"  # a link to the repository's models/ folder, packaged into wheels
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -62,7 +64,7 @@ class Split:
 
 
 def default_split() -> Split:
-    return Split.load(REPO_MODELS / "split_v1.json")
+    return Split.load(MODELS_DIR / "split_v1.json")
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -249,7 +249,7 @@ def load_checkpoint(path: str | Path) -> tuple[MaskedPoseAutoencoder, dict]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="moma-train", description="Train the MoMa masked pose auto-encoder on the CPU.")
-    p.add_argument("--config", default=str(Path(__file__).resolve().parents[2] / "models" / "train_config.json"),
+    p.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "models" / "train_config.json"),
                    help="training configuration JSON (default: models/train_config.json)")
     p.add_argument("--out", default="runs/default", help="run folder: checkpoints, log, data cache")
     p.add_argument("--data", default=None, help="data folder (default: $MOMA_DATA or ../shared/data)")
