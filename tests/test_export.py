@@ -1,0 +1,133 @@
+"""The torch side: model shapes and determinism, a tiny training run, ONNX export with parity and metadata."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="torch is not installed (pip install moma-rt[train])")
+
+from moma_rt.contract import KEY_CONTRACT, KEY_SLOTS, ModelInfo  # noqa: E402
+from moma_rt.export.model import MaskedPoseAutoencoder, ModelConfig  # noqa: E402
+from moma_rt.slots import default_slots  # noqa: E402
+
+
+TINY = "tests/data/tiny_config.json"
+
+
+def _inputs(b=2, w=8, s=62, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(b, w, s, 4, generator=g)
+    q = q / q.norm(dim=-1, keepdim=True)
+    mask = (torch.rand(b, w, s, generator=g) > 0.3).float()
+    static = torch.randn(b, s, 4, generator=g) * 0.1
+    return q * mask[..., None], mask, static
+
+
+@pytest.mark.parametrize("attention", ["full", "factorized"])
+def test_model_is_deterministic_and_outputs_unit_quaternions(attention):
+    model = MaskedPoseAutoencoder(ModelConfig(window=8, d_model=16, layers=2, heads=2, attention=attention))
+    model.train()  # no dropout by default, so train mode is deterministic too: masks are inputs
+    x = _inputs()
+    a, b = model(*x), model(*x)
+    assert a.shape == (2, 8, 62, 4)
+    assert torch.equal(a, b)
+    torch.testing.assert_close(a.norm(dim=-1), torch.ones(2, 8, 62), atol=1e-5, rtol=0)
+    # Shorter windows (a clip shorter than W) work.
+    q, mask, static = x
+    assert model(q[:, :3], mask[:, :3], static).shape == (2, 3, 62, 4)
+
+
+def test_masked_tokens_ignore_their_input():
+    model = MaskedPoseAutoencoder(ModelConfig(window=8, d_model=16, layers=1, heads=2)).eval()
+    q, mask, static = _inputs()
+    garbage = q + (1 - mask)[..., None] * 5.0  # junk where unobserved
+    torch.testing.assert_close(model(q, mask, static), model(garbage, mask, static))
+
+
+def test_bad_attention_mode():
+    with pytest.raises(ValueError, match="attention"):
+        MaskedPoseAutoencoder(ModelConfig(attention="sparse"))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, data):
+    from moma_rt.export.train import TrainConfig, train
+    out = tmp_path_factory.mktemp("tiny")
+    cfg = TrainConfig.load(TINY)
+    ckpt = train(cfg, out, data, log=lambda *_: None)
+    return out, ckpt
+
+
+def test_tiny_training_writes_a_complete_checkpoint(tiny_run):
+    out, ckpt = tiny_run
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    for key in ("model", "optimizer", "config", "model_config", "slots", "data_summary", "split", "step"):
+        assert key in ck, key
+    assert ck["step"] == 6
+    assert ck["data_summary"]["clips_train"] > 0 and ck["data_summary"]["characters_held_out"]
+    log = [json.loads(line) for line in (out / "train.log").read_text().splitlines()]
+    assert any("validation" in r for r in log)
+    assert np.isfinite(ck["validation"]["total"])
+
+
+def test_training_resumes_from_its_checkpoint(tiny_run, data):
+    from moma_rt.export.train import TrainConfig, train
+    out, ckpt = tiny_run
+    cfg = TrainConfig.load(TINY)
+    cfg.max_steps = 8
+    train(cfg, out, data, log=lambda *_: None)
+    assert torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)["step"] == 8
+
+
+def test_export_with_parity_and_metadata(tiny_run, tmp_path):
+    import onnxruntime as ort
+    from moma_rt.export.onnx import export_onnx
+    _, ckpt = tiny_run
+    out = tmp_path / "tiny.onnx"
+    rep = export_onnx(ckpt, out, log=lambda *_: None)
+    assert rep["max_abs_difference"] <= 1e-4 and rep["parity_inputs"] == "real"
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    meta = sess.get_modelmeta().custom_metadata_map
+    info = ModelInfo.from_metadata(meta, str(out))
+    assert info.window == 8 and info.fps == 30.0 and info.attention == "factorized"
+    assert info.slots.names == default_slots().names
+    assert meta[KEY_CONTRACT] == "1" and json.loads(meta[KEY_SLOTS])["version"] == "1"
+    assert info.training["non_commercial"] is True and "bandai" in info.training["licences"]
+    # Dynamic batch and window.
+    q, mask, static = (t.numpy() for t in _inputs(b=3, w=5))
+    assert sess.run(None, {"rotations": q, "source_mask": mask, "target_static": static})[0].shape == (3, 5, 62, 4)
+
+
+def test_export_refuses_on_parity_failure(tiny_run, tmp_path):
+    from moma_rt.export.onnx import ParityError, export_onnx
+    _, ckpt = tiny_run
+    out = tmp_path / "never.onnx"
+    with pytest.raises(ParityError, match="nothing written"):
+        export_onnx(ckpt, out, tolerance=-1.0, log=lambda *_: None)
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_export_cli_exit_codes(tiny_run, tmp_path):
+    from moma_rt.export.onnx import main
+    _, ckpt = tiny_run
+    assert main([str(tmp_path / "missing.pt")]) == 2
+    assert main([str(ckpt), "-o", str(tmp_path / "x.onnx"), "--tolerance", "-1"]) == 1
+    assert not (tmp_path / "x.onnx").exists()
+    assert main([str(ckpt), "-o", str(tmp_path / "ok.onnx")]) == 0 and (tmp_path / "ok.onnx").is_file()
+
+
+def test_full_attention_exports_too(tmp_path):
+    from moma_rt.export.onnx import export_onnx
+    from moma_rt.export.train import TrainConfig
+    cfg = TrainConfig.load(TINY)
+    cfg.model.attention = "full"
+    cfg.model.num_slots = 62
+    model = MaskedPoseAutoencoder(cfg.model)
+    ckpt = tmp_path / "full.pt"
+    torch.save({"model": model.state_dict(), "model_config": cfg.model.to_dict(), "config": cfg.to_dict(),
+                "slots": default_slots().to_json(), "data_summary": {}, "split": {}, "step": 0}, ckpt)
+    rep = export_onnx(ckpt, tmp_path / "full.onnx", log=lambda *_: None)
+    assert rep["max_abs_difference"] <= 1e-4
