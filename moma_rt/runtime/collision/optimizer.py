@@ -42,7 +42,9 @@ DEFAULT_SIGMA = 0.01
 DEFAULT_TEMPORAL_WEIGHT = 5.0
 TEMPORAL_DAMPING = 0.7
 DEFAULT_MAX_ITER = 15
-DEFAULT_MAX_ANGLE = np.pi / 4
+DEFAULT_MAX_ANGLE = 0.35
+DEFAULT_STEP_BOUND = 0.1
+DEFAULT_REACH = 0.5
 _FTOL = 1e-6
 _GTOL = 1e-5
 
@@ -99,7 +101,7 @@ class FaceObjective:
     """
 
     def __init__(self, model: CollisionModel, sigma: float, pair_set: str = "near",
-                 variable: np.ndarray | None = None) -> None:
+                 variable: np.ndarray | None = None, reach: float | None = DEFAULT_REACH) -> None:
         if pair_set not in ("near", "colliding"):
             raise InvalidDataError(f"pair_set must be 'near' or 'colliding', got {pair_set!r}")
         self.model = model
@@ -107,6 +109,7 @@ class FaceObjective:
         self.sigma = sigma
         self.pair_set = pair_set
         self.normaliser = float(model.num_faces)
+        self.reach = None if reach is None else reach * sigma
 
     def detect(self, vertices: np.ndarray) -> tuple[np.ndarray, int]:
         """The penalty pairs at ``vertices`` (P, 2) and the number of colliding pairs."""
@@ -124,8 +127,8 @@ class FaceObjective:
         colliding_parts = np.unique(key[hit])
         return cand[np.isin(key, colliding_parts)], count
 
-    def plan(self, pairs: np.ndarray) -> PenaltyPlan:
-        return PenaltyPlan(self.model.faces, pairs)
+    def plan(self, pairs: np.ndarray, vertices: np.ndarray | None = None) -> PenaltyPlan:
+        return PenaltyPlan(self.model.faces, pairs, vertices, self.sigma, self.reach)
 
     def evaluate(self, plan: PenaltyPlan, points: np.ndarray, need_grad: bool = True):
         return plan.evaluate(points, self.sigma, need_grad, local=True)
@@ -176,6 +179,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
                         max_angle: float = DEFAULT_MAX_ANGLE, neighbour_hops: int = 2,
                         rest_margin: float = 0.0, model: CollisionModel | None = None,
                         pair_set: str = "near", carry_pairs: bool = False,
+                        step_bound: float = DEFAULT_STEP_BOUND, reach: float | None = DEFAULT_REACH,
                         measure: bool = True) -> tuple[Motion, CollisionReport]:
     """Remove self-collisions of a skinned character from a motion, staying close to a reference.
 
@@ -201,6 +205,11 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
             neighbour_hops and rest_margin are ignored).
         pair_set: which pairs the face penalty holds: "near" or "colliding" (see :class:`FaceObjective`).
         carry_pairs: start each frame's pair set with the previous frame's.
+        step_bound: trust region of one solve: each increment component moves at most this far (radians)
+            from where the solve starts, since a pair set describes the contacts near its pose.
+        reach: evaluations of the field whose vertex is farther than ``reach * sigma`` from its receiver's
+            cone at detection are left out of the solve (None keeps all); the next detection catches a
+            vertex that travels farther.
         measure: also detect on the input and output frames for the report (not timed).
 
     Returns:
@@ -212,7 +221,8 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
                          sigma=sigma, redetect=redetect, excluded_pairs=excluded_pairs,
                          temporal_weight=temporal_weight, max_iter=max_iter, max_angle=max_angle,
                          neighbour_hops=neighbour_hops, rest_margin=rest_margin, model=model,
-                         pair_set=pair_set, carry_pairs=carry_pairs, measure=measure)
+                         pair_set=pair_set, carry_pairs=carry_pairs, step_bound=step_bound, reach=reach,
+                         measure=measure)
 
 
 def _optimize(motion: Motion, character: Character, *, reference: Motion | None = None,
@@ -222,6 +232,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                         max_angle: float = DEFAULT_MAX_ANGLE, neighbour_hops: int = 2,
                         rest_margin: float = 0.0, model: CollisionModel | None = None,
                         pair_set: str = "near", carry_pairs: bool = False,
+                        step_bound: float = DEFAULT_STEP_BOUND, reach: float | None = DEFAULT_REACH,
                         measure: bool = True) -> tuple[Motion, CollisionReport]:
     import os
 
@@ -248,7 +259,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
         variable = np.unique([skel.index(v) if isinstance(v, str) else int(v) for v in variable_joints])
     sigma = DEFAULT_SIGMA if sigma is None else float(sigma)
     if method == "face":
-        objective = FaceObjective(model, sigma, pair_set, variable)
+        objective = FaceObjective(model, sigma, pair_set, variable, reach)
     else:
         from .vertex_baseline import VertexObjective
         objective = VertexObjective(model, sigma, variable)
@@ -270,7 +281,6 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
     evals = np.zeros(nt, dtype=np.int64)
     dets = np.zeros(nt, dtype=np.int64)
     first_pairs = np.zeros(nt, dtype=np.int64)
-    bounds = [(-max_angle, max_angle)] * (3 * nv)
     delta = np.zeros((nv, 3))
     prev_correction = prev_prev_correction = None
     carried = None
@@ -298,7 +308,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
             if count == 0 and (r > 0 or not np.any(delta)):
                 break
             pairs = _union(pairs, found)
-            plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale)
+            plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale, x)
             fun = _make_objective(pose, joints, verts, plan, objective, tgt, temporal, lam, temporal_weight)
             # Solve on the objective divided by its starting value, so the tolerances are relative.
             f0 = fun(delta.ravel())[0]
@@ -308,7 +318,11 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                 f, g = fun(x)
                 return f * k, g * k
 
-            res = minimize(scaled, delta.ravel(), jac=True, method="L-BFGS-B", bounds=bounds,
+            # A trust region: the pair set describes the contacts near the pose it was detected at.
+            d0 = delta.ravel()
+            lo = np.maximum(d0 - step_bound, -max_angle)
+            hi = np.minimum(d0 + step_bound, max_angle)
+            res = minimize(scaled, d0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
                            options=dict(maxiter=max_iter, maxcor=10, ftol=_FTOL, gtol=_GTOL))
             delta = res.x.reshape(nv, 3)
             iters[t] += int(res.nit)
@@ -333,11 +347,13 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
 
 
 def _penalty_points(character: Character, pose: FramePose, objective, pairs: np.ndarray,
-                    rest_rot: np.ndarray, rest_pos: np.ndarray, scale: float):
+                    rest_rot: np.ndarray, rest_pos: np.ndarray, scale: float, vertices: np.ndarray | None = None):
     """The penalty plan of a pair set and its vertices as a PointSet of the frame (None, None if empty)."""
     if pairs is None or pairs.shape[0] == 0:
         return None, None
-    plan = objective.plan(pairs)
+    plan = objective.plan(pairs, vertices)
+    if plan.num_pairs == 0:
+        return None, None
     ids = plan.vertex_ids
     verts = pose.vertex_points(character.skin_joints[ids], character.skin_weights[ids], character.vertices[ids],
                                rest_rot, rest_pos, scale)

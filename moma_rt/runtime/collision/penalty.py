@@ -166,24 +166,30 @@ class PenaltyPlan:
         num_evaluations: distinct intruder-receiver combinations evaluated.
     """
 
-    def __init__(self, faces: np.ndarray, pairs: np.ndarray) -> None:
+    def __init__(self, faces: np.ndarray, pairs: np.ndarray, vertices: np.ndarray | None = None,
+                 sigma: float | None = None, reach: float | None = None) -> None:
+        faces = np.asarray(faces)
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        recv_faces, recv_local = np.unique(pairs, return_inverse=True)
-        recv_local = recv_local.reshape(-1, 2)
-        corner_ids = np.asarray(faces)[recv_faces]  # (R, 3) mesh vertex ids
-        self.vertex_ids, local = np.unique(corner_ids, return_inverse=True)
-        self.receiver_corners = local.reshape(-1, 3)  # (R, 3) local vertex ids
-        # Evaluation: corner k of face pairs[p, side] against receiver pairs[p, 1 - side].
-        intr = np.concatenate([recv_local[:, 0], recv_local[:, 1]])
-        recv = np.repeat(np.concatenate([recv_local[:, 1], recv_local[:, 0]]), 3)
-        vert = self.receiver_corners[intr].reshape(-1)
-        nrec = max(recv_faces.shape[0], 1)
-        combo, count = np.unique(vert * nrec + recv, return_counts=True)
-        self.eval_vertex = combo // nrec
-        self.eval_receiver = combo % nrec
+        # Evaluation: corner k of face pairs[p, side] against receiver face pairs[p, 1 - side].
+        intr = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        recv = np.repeat(np.concatenate([pairs[:, 1], pairs[:, 0]]), 3)
+        vert = faces[intr].reshape(-1)
+        nf = faces.shape[0] if faces.size else 1
+        combo, count = np.unique(vert * nf + recv, return_counts=True)
+        vert, recv = combo // nf, combo % nf
+        if vertices is not None and reach is not None and vert.size:
+            keep = _within_reach(vertices, faces, vert, recv, sigma, reach)
+            vert, recv, count = vert[keep], recv[keep], count[keep]
+        recv_faces, recv_local = np.unique(recv, return_inverse=True)
+        corner_ids = faces[recv_faces]  # (R, 3) mesh vertex ids
+        self.vertex_ids, local = np.unique(np.concatenate([vert, corner_ids.reshape(-1)]), return_inverse=True)
+        n = vert.shape[0]
+        self.eval_vertex = local[:n]
+        self.receiver_corners = local[n:].reshape(-1, 3)  # (R, 3) local vertex ids
+        self.eval_receiver = recv_local.reshape(-1)
         self.eval_count = count.astype(np.float64)
-        self.num_pairs = pairs.shape[0]
-        self.num_evaluations = self.eval_vertex.shape[0]
+        self.num_pairs = pairs.shape[0] if n else 0
+        self.num_evaluations = n
 
     def evaluate(self, vertices: np.ndarray, sigma: float, need_grad: bool = True,
                  local: bool = False) -> tuple[float, np.ndarray | None]:
@@ -217,6 +223,22 @@ class PenaltyPlan:
         g = np.zeros_like(vertices)
         g[self.vertex_ids] = g_local
         return xi, g
+
+
+def _within_reach(vertices: np.ndarray, faces: np.ndarray, vert: np.ndarray, recv: np.ndarray, sigma: float,
+                  reach: float) -> np.ndarray:
+    """Evaluations whose vertex is within ``reach`` of its receiver's cone now. (E,) bool
+
+    A vertex farther than that cannot enter the cone in one solve unless it moves more than ``reach``;
+    if it does, the next detection sees the collision.
+    """
+    t = vertices[faces[recv]]
+    fr = receiver_frames(t[:, 0], t[:, 1], t[:, 2])
+    e = vertices[vert] - fr["centre"]
+    h = _dot(e, fr["normal"])
+    rl = np.sqrt(np.maximum(_dot(e, e) - h * h, 0.0))
+    cone = fr["radius"] * (1.0 + np.maximum(-h, 0.0) / sigma)
+    return (h < sigma + reach) & (rl < cone + reach)
 
 
 def _scatter(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:

@@ -110,7 +110,7 @@ class VertexObjective:
         first = np.concatenate([[True], v[1:] != v[:-1]])
         return np.stack([v[first], other[first]], axis=-1), count
 
-    def plan(self, assignments: np.ndarray) -> VertexPlan:
+    def plan(self, assignments: np.ndarray, vertices: np.ndarray | None = None) -> VertexPlan:
         return VertexPlan(self.model.faces, assignments)
 
     def evaluate(self, plan: VertexPlan, points: np.ndarray, need_grad: bool = True):
