@@ -42,8 +42,11 @@ def _compare_bones(src_motion, out_motion):
             continue
         ds = ps[:, src.mapping.slot_joints[a]] - ps[:, js]
         dt = pt[:, tgt.mapping.slot_joints[a]] - pt[:, jt]
-        ds /= np.linalg.norm(ds, axis=1, keepdims=True)
-        dt /= np.linalg.norm(dt, axis=1, keepdims=True)
+        ls, lt = np.linalg.norm(ds, axis=1), np.linalg.norm(dt, axis=1)
+        if ls.min() < 1e-9 or lt.min() < 1e-9:
+            continue  # a zero-length bone (CMU's hip links) has no direction
+        ds /= ls[:, None]
+        dt /= lt[:, None]
         cos[name] = float(np.min(np.sum(ds * dt, axis=1)))
     return cos, src, tgt, ps, pt
 
