@@ -14,7 +14,7 @@ import scipy.sparse as sp
 
 from ...character import Character
 from ...errors import InvalidDataError
-from .geometry import face_areas, face_boxes, triangles_intersect, vertex_normals
+from .geometry import face_areas, face_boxes, face_boxes_t, triangles_intersect, vertex_normals
 from .parts import allowed_joint_pairs, face_joints, normalise_groups
 
 
@@ -66,6 +66,7 @@ class CollisionModel:
         counts = np.bincount(self.face_unit, minlength=self.num_units)
         self.unit_start = np.concatenate([[0], np.cumsum(counts)])
         self._sorted_faces = self.faces[self.order]
+        self._sorted_faces_t = np.ascontiguousarray(self._sorted_faces.T)
         areas = face_areas(character.vertices, self.faces)
         # Degenerate faces have no normal or circumcircle: they never collide.
         self.valid = areas > 1e-12 * max(self.height, 1e-12) ** 2
@@ -112,16 +113,17 @@ class CollisionModel:
 
     def candidate_pairs(self, vertices: np.ndarray) -> np.ndarray:
         """Allowed face pairs whose bounding boxes overlap (broad phase). (V, 3) -> (C, 2), in mesh ids"""
-        lo, hi = face_boxes(vertices, self._sorted_faces)
+        lo, hi = face_boxes_t(vertices, self._sorted_faces_t)  # (3, F) each
         # Degenerate faces get an empty box so they meet nothing.
-        lo[~self._valid_sorted] = np.inf
-        hi[~self._valid_sorted] = -np.inf
+        bad = ~self._valid_sorted
+        lo[:, bad] = np.inf
+        hi[:, bad] = -np.inf
         starts = self.unit_start
         nonempty = np.flatnonzero(np.diff(starts) > 0)
         plo = np.full((self.num_units, 3), np.inf)
         phi = np.full((self.num_units, 3), -np.inf)
-        plo[nonempty] = np.minimum.reduceat(lo, starts[nonempty], axis=0)
-        phi[nonempty] = np.maximum.reduceat(hi, starts[nonempty], axis=0)
+        plo[nonempty] = np.minimum.reduceat(lo, starts[nonempty], axis=1).T
+        phi[nonempty] = np.maximum.reduceat(hi, starts[nonempty], axis=1).T
         overlap = np.all((plo[:, None] <= phi[None]) & (phi[:, None] >= plo[None]), axis=-1)
         pa, pb = np.nonzero(np.triu(overlap & self.allowed, k=1))
         out_a, out_b = [], []
@@ -217,26 +219,26 @@ class CollisionModel:
 
 
 def _inside(lo: np.ndarray, hi: np.ndarray, start: int, stop: int, r_lo: np.ndarray, r_hi: np.ndarray) -> np.ndarray:
-    """Indices in ``start:stop`` of boxes overlapping the box ``[r_lo, r_hi]``."""
-    l = lo[start:stop]
-    h = hi[start:stop]
-    m = (l[:, 0] <= r_hi[0]) & (h[:, 0] >= r_lo[0]) & (l[:, 1] <= r_hi[1]) & (h[:, 1] >= r_lo[1]) \
-        & (l[:, 2] <= r_hi[2]) & (h[:, 2] >= r_lo[2])
+    """Indices in ``start:stop`` of boxes (component-major (3, F)) overlapping the box ``[r_lo, r_hi]``."""
+    m = (lo[0, start:stop] <= r_hi[0]) & (hi[0, start:stop] >= r_lo[0])
+    m &= (lo[1, start:stop] <= r_hi[1]) & (hi[1, start:stop] >= r_lo[1])
+    m &= (lo[2, start:stop] <= r_hi[2]) & (hi[2, start:stop] >= r_lo[2])
     return np.flatnonzero(m) + start
 
 
 def _bipartite_sweep(lo: np.ndarray, hi: np.ndarray, ia: np.ndarray, ib: np.ndarray,
                      axis: int) -> tuple[np.ndarray, np.ndarray]:
-    """All (a, b) with a in ``ia``, b in ``ib`` whose boxes overlap: sort b by its low end on ``axis``,
-    take the b whose low end lies in [lo_a - longest b, hi_a], then test the full boxes."""
-    lb = lo[ib, axis]
+    """All (a, b) with a in ``ia``, b in ``ib`` whose boxes (component-major (3, F)) overlap: sort b by its
+    low end on ``axis``, take the b whose low end lies in [lo_a - longest b, hi_a], then test the full
+    boxes."""
+    lb = lo[axis, ib]
     order = np.argsort(lb)
     lb = lb[order]
     ib = ib[order]
-    longest = float(np.max(hi[ib, axis] - lb))
-    la = lo[ia, axis]
+    longest = float(np.max(hi[axis, ib] - lb))
+    la = lo[axis, ia]
     first = np.searchsorted(lb, la - longest, side="left")
-    last = np.searchsorted(lb, hi[ia, axis], side="right")
+    last = np.searchsorted(lb, hi[axis, ia], side="right")
     counts = last - first
     total = int(counts.sum())
     if total == 0:
@@ -244,5 +246,7 @@ def _bipartite_sweep(lo: np.ndarray, hi: np.ndarray, ia: np.ndarray, ib: np.ndar
     rep_a = np.repeat(ia, counts)
     offs = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(first, counts)
     rep_b = ib[offs]
-    keep = np.all((lo[rep_a] <= hi[rep_b]) & (hi[rep_a] >= lo[rep_b]), axis=1)
+    keep = np.ones(total, dtype=bool)
+    for c in range(3):
+        keep &= (lo[c, rep_a] <= hi[c, rep_b]) & (hi[c, rep_a] >= lo[c, rep_b])
     return rep_a[keep], rep_b[keep]

@@ -17,10 +17,29 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def face_boxes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned bounding boxes of triangles. (V, 3), (F, 3) -> lo (F, 3), hi (F, 3)"""
-    a = vertices[faces[:, 0]]
-    b = vertices[faces[:, 1]]
-    c = vertices[faces[:, 2]]
-    return np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+    t = np.take(vertices, faces.reshape(-1), axis=0).reshape(-1, 3, 3)
+    return t.min(axis=1), t.max(axis=1)
+
+
+def face_boxes_t(vertices: np.ndarray, faces_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Face boxes component-major: (V, 3) vertices, (3, F) corner indices -> lo (3, F), hi (3, F).
+
+    Gathering one coordinate at a time from contiguous 1-D arrays is about 2.5x faster than gathering
+    (F, 3) rows (measured on Xbot, 49k faces: 1.1 ms against 2.8 ms).
+    """
+    xt = np.ascontiguousarray(vertices.T)
+    nf = faces_t.shape[1]
+    lo = np.empty((3, nf))
+    hi = np.empty((3, nf))
+    for c in range(3):
+        a = xt[c][faces_t[0]]
+        b = xt[c][faces_t[1]]
+        d = xt[c][faces_t[2]]
+        np.minimum(a, b, out=lo[c])
+        np.minimum(lo[c], d, out=lo[c])
+        np.maximum(a, b, out=hi[c])
+        np.maximum(hi[c], d, out=hi[c])
+    return lo, hi
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

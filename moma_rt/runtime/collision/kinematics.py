@@ -33,32 +33,30 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices. (N, 3) -> (N, 3, 3)"""
-    z = np.zeros(v.shape[0])
-    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1),
-                     np.stack([v[:, 2], z, -v[:, 0]], -1),
-                     np.stack([-v[:, 1], v[:, 0], z], -1)], axis=-2)
-
-
 def exp_and_right_jacobian(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation matrices exp(delta) and right Jacobians J_r(delta) of rotation vectors. (N, 3) -> 2 x (N, 3, 3)
 
-    ``exp(delta + d) ~= exp(delta) exp(J_r(delta) d)``.
+    ``exp(delta + d) ~= exp(delta) exp(J_r(delta) d)``. With ``K = [delta]x`` and ``K^2 = d d^T - t^2 I``:
+    ``exp = (1 - b t^2) I + a K + b d d^T`` and ``J_r = (1 - c t^2) I - b K + c d d^T``.
     """
     theta2 = np.einsum("ni,ni->n", delta, delta)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
     safe = np.where(small, 1.0, theta)
+    sin, cos = np.sin(safe), np.cos(safe)
     # Taylor series near zero keep both maps smooth at the identity.
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)                    # sin t / t
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))  # (1 - cos t) / t^2
-    c = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (safe - np.sin(safe)) / (safe ** 3))  # (t - sin t) / t^3
-    k = _skew(delta)
-    k2 = k @ k
+    a = np.where(small, 1.0 - theta2 / 6.0, sin / safe)                              # sin t / t
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - cos) / (safe * safe))            # (1 - cos t) / t^2
+    c = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (safe - sin) / (safe ** 3))      # (t - sin t) / t^3
+    n = delta.shape[0]
+    k = np.zeros((n, 9))
+    k[:, 1], k[:, 2], k[:, 5] = -delta[:, 2], delta[:, 1], -delta[:, 0]
+    k[:, 3], k[:, 6], k[:, 7] = delta[:, 2], -delta[:, 1], delta[:, 0]
+    k = k.reshape(n, 3, 3)
+    outer = delta[:, :, None] * delta[:, None, :]
     eye = np.eye(3)
-    rot = eye + a[:, None, None] * k + b[:, None, None] * k2
-    jac = eye - b[:, None, None] * k + c[:, None, None] * k2
+    rot = (1.0 - b * theta2)[:, None, None] * eye + a[:, None, None] * k + b[:, None, None] * outer
+    jac = (1.0 - c * theta2)[:, None, None] * eye - b[:, None, None] * k + c[:, None, None] * outer
     return rot, jac
 
 

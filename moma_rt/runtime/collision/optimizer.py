@@ -50,7 +50,10 @@ DEFAULT_MAX_ANGLE = 0.35
 DEFAULT_STEP_BOUND = 0.1
 DEFAULT_REACH = 0.5
 COLD_START_ROUNDS = 3
+# A frame without collisions only relaxes toward the reference: a few iterations, finished over frames.
+RELAX_ITER = 5
 DEFAULT_SMOOTH_FRAMES = 1.5
+DEFAULT_PAIR_TOLERANCE = 2
 _FTOL = 1e-6
 _GTOL = 1e-5
 
@@ -186,7 +189,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
                         rest_margin: float = 0.0, model: CollisionModel | None = None,
                         pair_set: str = "near", carry_pairs: bool = False,
                         step_bound: float = DEFAULT_STEP_BOUND, reach: float | None = DEFAULT_REACH,
-                        smooth_frames: float = DEFAULT_SMOOTH_FRAMES,
+                        smooth_frames: float = DEFAULT_SMOOTH_FRAMES, pair_tolerance: int = DEFAULT_PAIR_TOLERANCE,
                         measure: bool = True) -> tuple[Motion, CollisionReport]:
     """Remove self-collisions of a skinned character from a motion, staying close to a reference.
 
@@ -219,6 +222,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
             vertex that travels farther.
         smooth_frames: standard deviation, in frames, of a Gaussian applied over time to the increments
             after the per-frame solves (0 turns it off).
+        pair_tolerance: after the first solve of a frame, stop once this few colliding pairs are left.
         measure: also detect on the input and output frames for the report (not timed).
 
     Returns:
@@ -231,7 +235,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
                          temporal_weight=temporal_weight, max_iter=max_iter, max_angle=max_angle,
                          neighbour_hops=neighbour_hops, rest_margin=rest_margin, model=model,
                          pair_set=pair_set, carry_pairs=carry_pairs, step_bound=step_bound, reach=reach,
-                         smooth_frames=smooth_frames, measure=measure)
+                         smooth_frames=smooth_frames, pair_tolerance=pair_tolerance, measure=measure)
 
 
 def _optimize(motion: Motion, character: Character, *, reference: Motion | None = None,
@@ -242,7 +246,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                         rest_margin: float = 0.0, model: CollisionModel | None = None,
                         pair_set: str = "near", carry_pairs: bool = False,
                         step_bound: float = DEFAULT_STEP_BOUND, reach: float | None = DEFAULT_REACH,
-                        smooth_frames: float = DEFAULT_SMOOTH_FRAMES,
+                        smooth_frames: float = DEFAULT_SMOOTH_FRAMES, pair_tolerance: int = DEFAULT_PAIR_TOLERANCE,
                         measure: bool = True) -> tuple[Motion, CollisionReport]:
     import os
 
@@ -321,6 +325,10 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                 first_pairs[t] = count
             if count == 0 and (r > 0 or not np.any(delta)):
                 break
+            if r > 0 and count <= pair_tolerance:
+                # A few stubborn pairs are not worth another detection and solve (the next frame, warm
+                # started from here, sees them again).
+                break
             pairs = _union(pairs, found)
             plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale, x)
             fun = _make_objective(pose, joints, verts, plan, objective, tgt, temporal, lam, temporal_weight)
@@ -337,7 +345,8 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
             lo = np.maximum(d0 - step_bound, -max_angle)
             hi = np.minimum(d0 + step_bound, max_angle)
             res = minimize(scaled, d0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-                           options=dict(maxiter=max_iter, maxcor=10, ftol=_FTOL, gtol=_GTOL))
+                           options=dict(maxiter=max_iter if plan is not None else RELAX_ITER, maxcor=10,
+                                        ftol=_FTOL, gtol=_GTOL))
             delta = res.x.reshape(nv, 3)
             iters[t] += int(res.nit)
             evals[t] += int(res.nfev)
