@@ -19,7 +19,7 @@ import numpy as np
 from ..baseline import ground_offset, retarget_copy, same_rig, scale_root_motion
 from ..canonical import CanonicalRig, canonical_rig
 from ..character import Character
-from ..errors import MappingError, MomaError
+from ..errors import MappingError, ModelError, MomaError
 from ..features import target_static
 from ..io import load_character, load_motion, save_motion
 from ..motion import Motion, interpolate_frames
@@ -176,9 +176,9 @@ class Retargeter:
 
         session = self.session
         if session.info.slots.names != src.slots.names:
-            raise MomaError(f"the model's slot set (version {session.info.slots.version}, "
-                            f"{session.info.slots.num_slots} slots) differs from this moma-rt's "
-                            f"(version {src.slots.version}); use a matching model", path=session.path)
+            raise ModelError(f"the model's slot set (version {session.info.slots.version}, "
+                             f"{session.info.slots.num_slots} slots) differs from this moma-rt's "
+                             f"(version {src.slots.version}); use a matching model", path=session.path)
         keep = session.info.keep_observed if keep_observed is None else bool(keep_observed)
         times = {}
         t = time.perf_counter()
@@ -191,11 +191,15 @@ class Retargeter:
                                       keep_observed=keep, batch_size=self.batch_size)
         times["network"] = time.perf_counter() - t
         t = time.perf_counter()
-        if at_rate is not motion:
+        full_world = motion.fk()
+        # A relabelled rate (a file's 1/30 s stored as 0.0333333) keeps the frames one to one.
+        if at_rate.num_frames != motion.num_frames or abs(at_rate.fps - motion.fps) >= 1e-5 * motion.fps:
             # Back to the source's frame times: slerp between the network's frames.
             src_times = np.arange(motion.num_frames) * (session.fps / motion.fps)
             pred = interpolate_frames(pred, np.minimum(src_times, pred.shape[0] - 1), rotations=True)
-        full_world = motion.fk()
+            if keep:
+                # Observed slots are the source's own rotations at its own rate, not resampled twice.
+                pred[:, src.present] = src.slot_rotations(motion, full_world)[:, src.present]
         hips = src.hips_positions(motion, full_world)
         ground = ground_offset(full_world[1], src.height)
         hips = scale_root_motion(hips - np.array([0.0, ground, 0.0]), src, tgt)

@@ -17,6 +17,7 @@ from ..contract import (INPUT_NAMES, INPUT_ROTATIONS, INPUT_SOURCE_MASK, INPUT_T
                         OUTPUT_ROTATIONS, ModelInfo)
 from ..errors import ModelError
 from ..paths import PACKAGE_DIR, REPO_ROOT
+from ..slots import default_slots
 
 DEFAULT_MODEL_NAME = "moma_default.onnx"
 PROVIDER = "CPUExecutionProvider"
@@ -74,7 +75,16 @@ class ModelSession:
                              path=self.path) from None
         meta = self.session.get_modelmeta().custom_metadata_map
         self.info = ModelInfo.from_metadata(meta, str(self.path))
+        self._check_slots()
         self._check_io()
+
+    def _check_slots(self) -> None:
+        # Features are built on this moma-rt's slot set: a model trained on another one would read them wrongly.
+        ours, theirs = default_slots(), self.info.slots
+        if theirs.names != ours.names or not np.array_equal(theirs.parents, ours.parents):
+            raise ModelError(f"the model's slot set (version {theirs.version}, {theirs.num_slots} slots) differs "
+                             f"from this moma-rt's (version {ours.version}, {ours.num_slots} slots); use a "
+                             f"matching model", path=self.path)
 
     def _check_io(self) -> None:
         inputs = {i.name: i for i in self.session.get_inputs()}

@@ -1,0 +1,304 @@
+"""moma_rt.Retargeter on real pairs: output on the target rig at the source's length and rate, feet on the floor,
+hips scaled by the leg ratio, observed slots kept, windows cross-faded, short and 120 fps clips, the optimizer
+stage, saving, and errors a user can cause."""
+
+from __future__ import annotations
+
+import warnings
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from moma_rt import (ClipNotFoundError, InvalidDataError, MappingError, MomaError, Motion, ParseError, Retargeter,
+                     list_clips, load_character, load_motion, quat)
+from moma_rt.baseline import ground_offset
+from moma_rt.canonical import canonical_rig
+from moma_rt.features import WindowPlan
+from moma_rt.runtime.network import predict_slot_rotations
+from moma_rt.slots import default_slots
+from tests.conftest import real_path
+from tests.runtime_fixtures import default_model, tiny_model  # noqa: F401  (fixtures)
+
+warnings.filterwarnings("ignore", category=UserWarning)
+
+BANDAI_WALK = ("motions", "bandai-1", "data", "dataset-1_walk_normal_001.bvh")
+CMU = ("motions", "cmu", "01_01.bvh")
+XBOT = ("characters", "mixamo", "Xbot.glb")
+PAIRS = {
+    "bandai-xbot": (BANDAI_WALK, None, XBOT),
+    "cmu-cesiumman": (CMU, None, ("characters", "khronos", "CesiumMan.gltf")),
+    "xbot-robot": (XBOT, "walk", ("characters", "quaternius", "robot.glb")),
+    "deepmimic-soldier": (("motions", "deepmimic", "motions", "humanoid3d_run.txt"), None,
+                          ("characters", "mixamo", "Soldier.glb")),
+}
+FLOOR_TOLERANCE = 0.05  # of the target's height
+
+
+_CACHE: dict = {}
+
+
+def _load(kind: str, parts: tuple, clip=None):
+    key = (kind, parts, clip)
+    if key not in _CACHE:
+        _CACHE[key] = load_motion(real_path(*parts), clip=clip) if kind == "motion" else load_character(real_path(*parts))
+    return _CACHE[key]
+
+
+def _pair(name: str, max_frames: int = 600):
+    src, clip, tgt = PAIRS[name]
+    motion = _load("motion", src, clip)
+    return (motion.slice(0, max_frames) if motion.num_frames > max_frames else motion), _load("character", tgt)
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_model) -> Retargeter:
+    return Retargeter(tiny_model, threads=1)
+
+
+@pytest.fixture(params=["tiny", "default"])
+def model_retargeter(request) -> Retargeter:
+    """The tiny model, and the shipped one once it exists."""
+    path = request.getfixturevalue("tiny_model" if request.param == "tiny" else "default_model")
+    return Retargeter(path, threads=1)
+
+
+def _slot_angles(src_motion, out_motion, slots_mask=None):
+    """Angle between source and output canonical slot rotations, per frame and compared slot. (T, K)"""
+    src = canonical_rig(src_motion.skeleton, motion=src_motion)
+    tgt = canonical_rig(out_motion.skeleton)
+    both = src.present & tgt.present if slots_mask is None else slots_mask
+    a, b = src.slot_rotations(src_motion)[:, both], tgt.slot_rotations(out_motion)[:, both]
+    return quat.angle(quat.mul(quat.conj(a), b))
+
+
+@pytest.mark.parametrize("method", ["copy", "moma"])
+@pytest.mark.parametrize("pair", sorted(PAIRS))
+def test_real_pair(tiny, pair, method):
+    motion, target = _pair(pair)
+    result = tiny.retarget(motion, target, method=method, optimize=False)
+    out = result.motion
+    assert out.skeleton is target.skeleton and result.character is target
+    assert out.num_frames == motion.num_frames and out.fps == motion.fps
+    wr, wp = out.fk()
+    assert np.all(np.isfinite(wr)) and np.all(np.isfinite(wp))
+    src_rig = canonical_rig(motion.skeleton, motion=motion)
+    tgt_rig = canonical_rig(target.skeleton)
+    h = tgt_rig.height
+
+    # Feet (ankles and toes) stay on or above the floor, to a few percent of the height.
+    feet = [j for s in ("foot_l", "foot_r", "toe_l", "toe_r") if (j := tgt_rig.mapping.joint_for(s)) >= 0]
+    assert len(feet) >= 2
+    lowest = wp[:, feet, 1].min(axis=1)
+    assert lowest.min() > -FLOOR_TOLERANCE * h, f"feet {-lowest.min() / h:.1%} of the height below the floor"
+    assert np.percentile(lowest, 5) < 0.25 * h  # and they do come down to it
+
+    # The hips trajectory is the source's (grounded), scaled by the ratio of leg lengths.
+    scale = tgt_rig.leg_length / src_rig.leg_length
+    assert result.report["leg_scale"] == pytest.approx(scale)
+    swr, swp = motion.fk()
+    hs = swp[:, src_rig.mapping.joint_for("hips")] - [0.0, ground_offset(swp, src_rig.height), 0.0]
+    ht = wp[:, tgt_rig.mapping.joint_for("hips")]
+    np.testing.assert_allclose(ht, scale * hs, atol=1e-6 * h)
+
+    rep = result.report
+    assert rep["method"] == method and rep["frames"] == motion.num_frames and rep["optimizer"] is None
+    assert rep["target_mapping"]["coverage"] > 0.5 and rep["source_mapping"]["slots_filled"] >= 15
+    assert rep["seconds"]["total"] >= rep["seconds"]["retarget"] >= 0
+    if method == "moma":
+        assert {"features", "network", "to_target"} <= set(rep["seconds"])
+        assert rep["keep_observed"] is True  # what the model's metadata says
+
+
+def test_moma_fills_slots_the_source_lacks(tiny):
+    # Bandai has no fingers, Xbot has: copy leaves them at rest, the network gives them rotations.
+    motion, target = _pair("bandai-xbot")
+    copy = tiny.retarget(motion, target, method="copy", optimize=False).motion
+    moma = tiny.retarget(motion, target, optimize=False).motion
+    src = canonical_rig(motion.skeleton, motion=motion)
+    tgt = canonical_rig(target.skeleton)
+    filled = tgt.present & ~src.present
+    assert filled.sum() >= 20
+    a = tgt.slot_rotations(copy)[:, filled]
+    b = tgt.slot_rotations(moma)[:, filled]
+    assert quat.angle(quat.mul(quat.conj(a), b)).max() > 1e-2
+
+
+@pytest.mark.parametrize("pair", ["bandai-xbot", "cmu-cesiumman"])
+def test_keep_observed_keeps_observed_slots_exactly(tiny, pair):
+    # CMU is at 120 fps: the kept slots must be the source's own frames, not a 30 fps resampling of them.
+    motion, target = _pair(pair, 300)
+    kept = tiny.retarget(motion, target, optimize=False, keep_observed=True)
+    assert kept.report["keep_observed"] is True
+    assert _slot_angles(motion, kept.motion).max() < 1e-6
+    free = tiny.retarget(motion, target, optimize=False, keep_observed=False)
+    assert free.report["keep_observed"] is False
+    assert _slot_angles(motion, free.motion).max() > 1e-2
+
+
+def test_120_fps_clip_comes_back_at_120_fps(tiny):
+    motion, target = _pair("cmu-cesiumman", 240)
+    assert motion.fps == pytest.approx(120, rel=1e-4)
+    out = tiny.retarget(motion, target, optimize=False, keep_observed=False).motion
+    assert out.fps == motion.fps and out.num_frames == motion.num_frames
+    # The network ran at 30 fps; its frames are slerped back, not held: no run of identical frames.
+    tgt = canonical_rig(target.skeleton)
+    rot = tgt.slot_rotations(out)[:, tgt.present]
+    step = quat.angle(quat.mul(quat.conj(rot[:-1]), rot[1:])).max(axis=1)
+    assert np.mean(step[20:] < 1e-9) < 0.05
+
+
+@pytest.mark.parametrize("frames", [1, 2, 5, 7, 20])
+def test_clip_shorter_than_a_window(model_retargeter, frames):
+    motion, target = _pair("bandai-xbot")
+    short = motion.slice(40, 40 + frames)
+    result = model_retargeter.retarget(short, target, optimize=False)
+    out = result.motion
+    assert out.num_frames == frames and np.all(np.isfinite(out.rotations))
+    window = model_retargeter.session.window
+    if frames < window:
+        assert _slot_angles(short, out).max() < 1e-6  # observed slots kept on a partial window too
+
+
+def _boundary_steps(pred: np.ndarray, window: int) -> tuple[float, float]:
+    """Largest frame-to-frame rotation change (over slots) into frames where a window starts or ends, and
+    into all other frames. (T, S, 4) -> (float, float)"""
+    plan = WindowPlan.for_clip(pred.shape[0], window)
+    edges = {int(s) for s in plan.starts} | {int(s) + plan.length for s in plan.starts}
+    step = quat.angle(quat.mul(quat.conj(pred[:-1]), pred[1:])).max(axis=1)
+    at_edge = np.isin(np.arange(1, pred.shape[0]), sorted(edges))
+    return float(step[at_edge].max()), float(step[~at_edge].max())
+
+
+def test_windows_cross_fade_without_jumps_on_real_data(model_retargeter):
+    motion, target = _pair("bandai-xbot")
+    session = model_retargeter.session
+    src = canonical_rig(motion.skeleton, motion=motion)
+    tgt = canonical_rig(target.skeleton)
+    pred = predict_slot_rotations(session, src.slot_rotations(motion), src.present, tgt.static_token(),
+                                  keep_observed=False)
+    assert pred.shape == (motion.num_frames, src.slots.num_slots, 4)
+    at_edge, elsewhere = _boundary_steps(pred, session.window)
+    assert at_edge <= 1.5 * elsewhere, (at_edge, elsewhere)
+
+
+class _DriftingModel:
+    """A stand-in session whose output turns by ``drift`` radians per frame of the window, so windows
+    disagree by ``drift * hop`` where they overlap: a hard cut between windows would show that jump."""
+
+    def __init__(self, window: int, drift: float):
+        self.window, self.drift = window, drift
+        self.info = SimpleNamespace(slots=default_slots())
+
+    def run(self, rotations, source_mask, target_static):
+        q = np.where(source_mask[..., None] > 0, rotations, np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32))
+        w = rotations.shape[1]
+        turn = quat.from_axis_angle(np.broadcast_to([0.0, 1.0, 0.0], (w, 3)), self.drift * np.arange(w))
+        return quat.mul(turn[None, :, None], q).astype(np.float32)
+
+
+def _hard_cut_weights(plan: WindowPlan) -> np.ndarray:
+    w = np.zeros((len(plan.starts), plan.length))
+    for i, start in enumerate(plan.starts):
+        stop = plan.starts[i + 1] if i + 1 < len(plan.starts) else plan.num_frames
+        w[i, : stop - start] = 1.0
+    return w
+
+
+def test_cross_fade_hides_disagreeing_windows(monkeypatch):
+    skeleton = load_motion(real_path(*BANDAI_WALK)).skeleton
+    still = Motion.rest(skeleton, 150)
+    src = canonical_rig(skeleton)
+    rot = src.slot_rotations(still)
+    drift, window = 0.05, 16
+    fake = _DriftingModel(window, drift)
+    static = np.zeros((src.slots.num_slots, 4))
+
+    def largest_step():
+        pred = predict_slot_rotations(fake, rot, src.present, static, keep_observed=False)
+        return float(quat.angle(quat.mul(quat.conj(pred[:-1]), pred[1:])).max())
+
+    assert largest_step() <= 1.05 * drift  # never more than one window's own per-frame change
+    # The same measure on hard cuts sees the windows' disagreement: the check above can fail.
+    monkeypatch.setattr(WindowPlan, "weights", _hard_cut_weights)
+    assert largest_step() > 3 * drift
+
+
+def test_optimizer_runs_on_a_skinned_target(tiny):
+    motion, target = _pair("bandai-xbot")
+    clip = motion.slice(60, 80)
+    result = tiny.retarget(clip, target, optimize=True, lam=0.6)
+    o = result.report["optimizer"]
+    assert isinstance(o, dict), o
+    assert o["frames"] == 20 and o["lambda"] == 0.6 and o["method"] == "face"
+    assert o["collisions_before"] > 0 and o["collisions_after"] < o["collisions_before"]
+    assert 0 <= o["fie_after"] < o["fie_before"]
+    assert result.report["seconds"]["optimize"] > 0
+    assert result.motion.num_frames == 20 and np.all(np.isfinite(result.motion.rotations))
+    # The optimizer moves the pose: it is not the network output handed through.
+    plain = tiny.retarget(clip, target, optimize=False).motion
+    assert not np.allclose(plain.rotations, result.motion.rotations)
+
+
+def test_optimizer_is_skipped_for_a_skeleton_only_target(tiny):
+    motion, _ = _pair("bandai-xbot")
+    skeleton_target = load_character(real_path(*CMU))  # a BVH target: a skeleton, no mesh
+    result = tiny.retarget(motion.slice(0, 20), skeleton_target, optimize=True)
+    assert result.report["optimizer"] == "skipped: the target has no mesh"
+    assert result.motion.skeleton is skeleton_target.skeleton
+
+
+@pytest.mark.parametrize("fmt", ["bvh", "glb", "npz"])
+def test_save_and_read_back(tiny, tmp_path, fmt):
+    motion, target = _pair("bandai-xbot")
+    result = tiny.retarget(motion.slice(0, 45), target, optimize=False)
+    path = result.save(tmp_path / f"out.{fmt}")
+    assert path.is_file() and [p.name for p in tmp_path.iterdir()] == [f"out.{fmt}"]
+    out = result.motion
+    clip = None
+    if fmt == "glb":
+        # The clip is added to the character's own file, whose other animations stay: read it by name.
+        clip = out.name
+        assert clip in list_clips(path)
+    back = load_motion(path, clip=clip)
+    assert back.skeleton.names == out.skeleton.names
+    assert back.num_frames == out.num_frames and back.fps == pytest.approx(out.fps, rel=1e-4)
+    h = canonical_rig(target.skeleton).height
+    np.testing.assert_allclose(back.fk()[1], out.fk()[1], atol=1e-3 * h)
+    if fmt == "glb":
+        again = load_character(path)
+        assert again.num_faces == target.num_faces and again.skeleton.names == target.skeleton.names
+
+
+def test_user_errors_are_moma_errors(tiny, tmp_path):
+    motion, target = _pair("bandai-xbot")
+    missing = tmp_path / "nope.bvh"
+    with pytest.raises(MomaError) as err:
+        tiny.retarget(missing, target)
+    assert str(missing) in str(err.value)
+
+    truncated = tmp_path / "cut.bvh"
+    truncated.write_bytes(real_path(*BANDAI_WALK).read_bytes()[:30000])
+    with pytest.raises(ParseError) as err:
+        tiny.retarget(truncated, target, optimize=False)
+    assert str(err.value).startswith(f"{truncated}:") and err.value.line is not None
+
+    with pytest.raises(ClipNotFoundError) as err:
+        tiny.retarget(real_path(*XBOT), target, clip="moonwalk", optimize=False)
+    assert str(real_path(*XBOT)) in str(err.value)
+    with pytest.raises(ClipNotFoundError):
+        tiny.retarget(real_path(*XBOT), target, clip=99, optimize=False)
+
+    with pytest.raises(MappingError):
+        tiny.retarget(motion, real_path("characters", "khronos", "SimpleSkin.gltf"), optimize=False)
+    with pytest.raises(MomaError, match="method"):
+        tiny.retarget(motion, target, method="ik")
+    for lam in (0.0, 1.0, -0.5, 2.0):
+        with pytest.raises(MomaError, match="lambda"):
+            tiny.retarget(motion, target, lam=lam)
+    with pytest.raises(MomaError, match="no frames"):
+        tiny.retarget(motion.slice(0, 0), target, optimize=False)
+    with pytest.raises(InvalidDataError):
+        bad = motion.rotations.copy()
+        bad[3, 2] = np.nan
+        tiny.retarget(Motion(motion.skeleton, bad, motion.root_positions, motion.fps), target)
