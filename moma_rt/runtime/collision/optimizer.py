@@ -45,7 +45,7 @@ from .penalty import PenaltyPlan
 DEFAULT_SIGMA = 0.01
 DEFAULT_TEMPORAL_WEIGHT = 5.0
 TEMPORAL_DAMPING = 0.7
-DEFAULT_MAX_ITER = 15
+DEFAULT_MAX_ITER = 10
 DEFAULT_MAX_ANGLE = 0.35
 DEFAULT_STEP_BOUND = 0.1
 DEFAULT_REACH = 0.5
@@ -133,8 +133,8 @@ class FaceObjective:
         g = self.model.num_units
         part = self.model.face_unit
         key = part[cand[:, 0]] * g + part[cand[:, 1]]
-        colliding_parts = np.unique(key[hit])
-        return cand[np.isin(key, colliding_parts)], count
+        near = np.isin(key, np.unique(key[hit]))
+        return cand[near], count
 
     def plan(self, pairs: np.ndarray, vertices: np.ndarray | None = None) -> PenaltyPlan:
         return PenaltyPlan(self.model.faces, pairs, vertices, self.sigma, self.reach)
@@ -183,7 +183,7 @@ def skin_full(character: Character, pose: FramePose, state: dict, rest_rot: np.n
 
 def optimize_collisions(motion: Motion, character: Character, *, reference: Motion | None = None,
                         lam: float = 0.7, method: str = "face", variable_joints=None, joint_groups=None,
-                        rest_pose=None, sigma: float | None = None, redetect: int = 3, excluded_pairs=None,
+                        rest_pose=None, sigma: float | None = None, redetect: int = 2, excluded_pairs=None,
                         temporal_weight: float = DEFAULT_TEMPORAL_WEIGHT, max_iter: int = DEFAULT_MAX_ITER,
                         max_angle: float = DEFAULT_MAX_ANGLE, neighbour_hops: int = 2,
                         rest_margin: float = 0.0, model: CollisionModel | None = None,
@@ -240,7 +240,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
 
 def _optimize(motion: Motion, character: Character, *, reference: Motion | None = None,
                         lam: float = 0.7, method: str = "face", variable_joints=None, joint_groups=None,
-                        rest_pose=None, sigma: float | None = None, redetect: int = 3, excluded_pairs=None,
+                        rest_pose=None, sigma: float | None = None, redetect: int = 2, excluded_pairs=None,
                         temporal_weight: float = DEFAULT_TEMPORAL_WEIGHT, max_iter: int = DEFAULT_MAX_ITER,
                         max_angle: float = DEFAULT_MAX_ANGLE, neighbour_hops: int = 2,
                         rest_margin: float = 0.0, model: CollisionModel | None = None,

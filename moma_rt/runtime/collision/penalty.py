@@ -188,6 +188,8 @@ class PenaltyPlan:
         self.receiver_corners = local[n:].reshape(-1, 3)  # (R, 3) local vertex ids
         self.eval_receiver = recv_local.reshape(-1)
         self.eval_count = count.astype(np.float64)
+        self.receiver_corners_t = np.ascontiguousarray(self.receiver_corners.T)
+        self._scatter_index = np.concatenate([self.eval_vertex, self.receiver_corners_t.reshape(-1)])
         self.num_pairs = pairs.shape[0] if n else 0
         self.num_evaluations = n
 
@@ -200,29 +202,103 @@ class PenaltyPlan:
         if self.num_pairs == 0:
             return 0.0, (np.zeros_like(vertices) if need_grad else None)
         x = vertices if local else vertices[self.vertex_ids]
-        rc = self.receiver_corners
-        fr = receiver_frames(x[rc[:, 0]], x[rc[:, 1]], x[rc[:, 2]])
-        r = self.eval_receiver
-        phi, grads = field_terms(x[self.eval_vertex], fr["centre"][r], fr["normal"][r], fr["radius"][r],
-                                 sigma, need_grad)
-        xi = float(np.dot(phi * self.eval_count, phi))
+        xi, g_local = self._evaluate_t(np.ascontiguousarray(x.T), sigma, need_grad)
         if not need_grad:
             return xi, None
-        cnt = self.eval_count
-        g_v, g_centre_e, g_normal_e, g_radius_e = grads
-        nrec = rc.shape[0]
-        g_centre = _scatter(r, g_centre_e * cnt[:, None], nrec)
-        g_normal = _scatter(r, g_normal_e * cnt[:, None], nrec)
-        g_radius = np.bincount(r, weights=g_radius_e * cnt, minlength=nrec)
-        g_a, g_b, g_c = receiver_backward(fr, g_centre, g_normal, g_radius)
-        ns = x.shape[0]
-        idx = np.concatenate([self.eval_vertex, rc[:, 0], rc[:, 1], rc[:, 2]])
-        g_local = _scatter(idx, np.concatenate([g_v * cnt[:, None], g_a, g_b, g_c]), ns)
         if local:
             return xi, g_local
         g = np.zeros_like(vertices)
         g[self.vertex_ids] = g_local
         return xi, g
+
+    def _evaluate_t(self, xt: np.ndarray, sigma: float, need_grad: bool) -> tuple[float, np.ndarray | None]:
+        """The same computation as :func:`receiver_frames`, :func:`field_terms` and
+        :func:`receiver_backward`, on component-major (3, N) arrays: every operation then runs on
+        contiguous rows, about twice as fast as on (N, 3) arrays at these sizes."""
+        rc = self.receiver_corners_t
+        a = xt[:, rc[0]]
+        u = xt[:, rc[1]] - a
+        w = xt[:, rc[2]] - a
+        big_n = _cross_t(u, w)
+        nn = _dot_t(big_n, big_n)
+        nl = np.sqrt(nn)
+        uu = _dot_t(u, u)
+        ww = _dot_t(w, w)
+        m = uu * w - ww * u
+        q = _cross_t(m, big_n)
+        ql = np.sqrt(_dot_t(q, q))
+        two_nn = 2.0 * nn
+        centre = a + q / two_nn
+        radius = ql / two_nn
+        normal = big_n / nl
+        r = self.eval_receiver
+        c_e, n_e, rad_e = centre[:, r], normal[:, r], radius[r]
+        e = xt[:, self.eval_vertex] - c_e
+        h = _dot_t(e, n_e)
+        rad = e - h * n_e
+        rl = np.sqrt(_dot_t(rad, rad))
+        s = 1.0 - h / sigma
+        inside_cone = s > 0.0
+        s_safe = np.where(inside_cone, s, 1.0)
+        denom = rad_e * s_safe
+        d = rl / denom
+        active = inside_cone & (d < 1.0)
+        ps, dps = psi(h, sigma)
+        phi = np.where(active, (1.0 - d) * ps, 0.0)
+        cnt = self.eval_count
+        xi = float(np.dot(phi * cnt, phi))
+        if not need_grad:
+            return xi, None
+        g_phi = 2.0 * phi * cnt
+        g_d = -g_phi * ps
+        g_h = g_phi * (1.0 - d) * dps + g_d * d / (s_safe * sigma)
+        g_rl = g_d / denom
+        g_radius_e = -g_d * d / rad_e
+        g_rad = (g_rl / np.maximum(rl, 1e-300)) * rad
+        g_h = g_h - _dot_t(g_rad, n_e)
+        g_e = g_rad + g_h * n_e
+        g_normal_e = -h * g_rad + g_h * e
+        nrec = rc.shape[1]
+        g_centre = _scatter_t(r, -g_e, nrec)
+        g_normal = _scatter_t(r, g_normal_e, nrec)
+        g_radius = np.bincount(r, weights=g_radius_e, minlength=nrec)
+        # Back through normal = N / |N|, centre = a + q / (2 nn), radius = |q| / (2 nn).
+        g_big_n = (g_normal - _dot_t(g_normal, normal) * normal) / nl
+        g_q = g_centre / two_nn + (g_radius / (two_nn * np.maximum(ql, 1e-300))) * q
+        g_nn = -_dot_t(g_centre, q) / (two_nn * nn) - g_radius * ql / (two_nn * nn)
+        g_big_n = g_big_n + 2.0 * g_nn * big_n
+        g_m = _cross_t(big_n, g_q)
+        g_big_n = g_big_n + _cross_t(g_q, m)
+        g_w = uu * g_m - 2.0 * _dot_t(g_m, u) * w + _cross_t(g_big_n, u)
+        g_u = -ww * g_m + 2.0 * _dot_t(g_m, w) * u + _cross_t(w, g_big_n)
+        g_a = g_centre - g_u - g_w
+        ns = xt.shape[1]
+        idx = self._scatter_index
+        vals = np.concatenate([g_e, g_a, g_u, g_w], axis=1)
+        out = np.empty((ns, 3))
+        for k in range(3):
+            out[:, k] = np.bincount(idx, weights=vals[k], minlength=ns)
+        return xi, out
+
+
+def _dot_t(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross_t(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a[1] * b[2], a[2] * b[1], out=out[0])
+    np.subtract(a[2] * b[0], a[0] * b[2], out=out[1])
+    np.subtract(a[0] * b[1], a[1] * b[0], out=out[2])
+    return out
+
+
+def _scatter_t(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """Column sums of component-major ``values`` (3, N) grouped by ``index`` (N,). -> (3, size)"""
+    out = np.empty((3, size))
+    for k in range(3):
+        out[k] = np.bincount(index, weights=values[k], minlength=size)
+    return out
 
 
 def _within_reach(vertices: np.ndarray, faces: np.ndarray, vert: np.ndarray, recv: np.ndarray, sigma: float,
