@@ -208,6 +208,7 @@ def plot(sweep, rows, out_dir: Path) -> list[Path]:
     ax.set_xlabel("colliding face pairs in the input frame")
     ax.set_ylabel("ms per frame (face-based)")
     ax.set_xscale("symlog")
+    ax.set_yscale("log")
     ax.legend(fontsize=6)
     fig.tight_layout()
     path = out_dir / "collision_time.png"
@@ -217,6 +218,79 @@ def plot(sweep, rows, out_dir: Path) -> list[Path]:
     return written
 
 
+def compare_detection(frames=(0, 10, 20), repeats: int = 5, cache=None) -> list[dict]:
+    """Broad and narrow phase alternatives on real Xbot frames (copy of Ybot talk): ours against a global
+    sort-and-sweep over all faces and python-fcl BVHs per joint. Returns one dict per method and frame."""
+    from moma_rt.runtime.collision.geometry import face_boxes, triangles_intersect
+
+    cache = {} if cache is None else cache
+    character = load("Xbot", cache)
+    motion, _, _ = make_input("Xbot", "Ybot", "talk", max(frames) + 1, cache)
+    model = CollisionModel(character, joint_groups=hand_groups(character.skeleton))
+    wr, wp = motion.fk()
+    out = []
+    for t in frames:
+        x = character.skin(wr[t], wp[t])
+        # ours
+        best = np.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            cand, hit = model.detect(x)
+            best = min(best, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        cand2 = model.candidate_pairs(x)
+        broad = time.perf_counter() - t0
+        f = model.faces
+        t0 = time.perf_counter()
+        triangles_intersect(x[f[cand[:, 0]]], x[f[cand[:, 1]]])
+        narrow = time.perf_counter() - t0
+        out.append(dict(frame=t, method="ours (joint-pair prune + bipartite sweep + exact test)",
+                        ms=best * 1e3, broad_ms=broad * 1e3, narrow_us_per_pair=narrow / max(len(cand), 1) * 1e6,
+                        candidates=int(len(cand2)), colliding=int(hit.sum())))
+        # global sort-and-sweep over all faces on the longest axis of the mesh
+        t0 = time.perf_counter()
+        lo, hi = face_boxes(x, f)
+        axis = int(np.argmax(np.ptp(x, axis=0)))
+        order = np.argsort(lo[:, axis])
+        ls = lo[order, axis]
+        last = np.searchsorted(ls, hi[order, axis], side="right")
+        overlaps = int(np.sum(last - np.arange(len(ls)) - 1))
+        sweep_ms = (time.perf_counter() - t0) * 1e3
+        out.append(dict(frame=t, method="global sort-and-sweep, all faces (before any pair filter)",
+                        ms=sweep_ms, candidates=overlaps, note="one-axis overlaps to expand and filter"))
+        try:
+            import fcl
+        except ImportError:
+            continue
+        t0 = time.perf_counter()
+        objs = {}
+        for j in np.unique(model.face_joint):
+            ids = np.flatnonzero((model.face_joint == j) & model.valid)
+            used, local = np.unique(f[ids], return_inverse=True)
+            b = fcl.BVHModel()
+            b.beginModel(len(used), len(ids))
+            b.addSubModel(x[used], local.reshape(-1, 3))
+            b.endModel()
+            objs[int(j)] = (fcl.CollisionObject(b), ids)
+        build = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        found = 0
+        joints = sorted(objs)
+        for i, a in enumerate(joints):
+            for b in joints[i + 1:]:
+                if not model.allowed[a, b]:
+                    continue
+                req = fcl.CollisionRequest(num_max_contacts=100000, enable_contact=True)
+                res = fcl.CollisionResult()
+                if fcl.collide(objs[a][0], objs[b][0], req, res):
+                    found += len(res.contacts)
+        query = time.perf_counter() - t0
+        out.append(dict(frame=t, method="python-fcl: a BVH per joint, rebuilt per frame, allowed pairs",
+                        ms=(build + query) * 1e3, build_ms=build * 1e3, query_ms=query * 1e3,
+                        colliding=found, note="before the rest-contact filter"))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="two cases, 12 frames, a 2-point sweep")
@@ -224,6 +298,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write collision_results.md/.json and PNGs here")
     ap.add_argument("--no-sweep", action="store_true")
     ap.add_argument("--methods", default="face,vertex")
+    ap.add_argument("--detect", action="store_true", help="only compare detection algorithms")
     args = ap.parse_args(argv)
     if not (data_dir() / "characters").is_dir():
         print(f"no real data at {data_dir()} (set MOMA_DATA)", file=sys.stderr)
@@ -234,6 +309,11 @@ def main(argv=None) -> int:
     cache: dict = {}
     options: dict = {}
     print(f"load average at start: {os.getloadavg()}; cores: {os.cpu_count()}")
+    if args.detect:
+        for r in compare_detection():
+            print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in r.items()}))
+        print(f"load average at end: {os.getloadavg()}")
+        return 0
     print(HEADER)
     print(RULE)
     rows = []
