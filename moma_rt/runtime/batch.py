@@ -1,8 +1,8 @@
 """Batch retargeting for build farms: many clips onto one character, in worker processes.
 
 - Inputs: files, folders (searched recursively) and globs; a glTF/GLB source gives one job per clip.
-- ``--shard I/N`` keeps the jobs whose key hashes to I modulo N: stable across runs and machines as long
-  as the same paths are passed, and disjoint across I.
+- ``--shard I/N`` keeps the jobs whose key (the output's relative name) hashes to I modulo N: stable across
+  runs and machines, wherever each machine mounts the inputs, and disjoint across I.
 - Output names are deterministic: ``OUT/<relative folder>/<stem>[__<clip>].<format>``. An output newer
   than its source, the target, the model and the mapping file is skipped unless ``force``.
 - Each worker process holds one onnxruntime session with ``threads`` threads, pinned to its own cores
@@ -129,11 +129,14 @@ def plan_jobs(sources: list[str], out: str | Path, fmt: str, shard: tuple[int, i
             if clip is not None:
                 stem += "__" + "".join(c if c.isalnum() or c in "-_." else "_" for c in clip)
             output = Path(out) / f"{stem}.{fmt}"
-            key = path.as_posix() + (f"#{clip}" if clip is not None else "")
+            label = path.as_posix() + (f"#{clip}" if clip is not None else "")
             if str(output) in seen:
-                bad.append({"source": key, "error": f"output name {output} collides with {seen[str(output)]}"})
+                bad.append({"source": label, "error": f"output name {output} collides with {seen[str(output)]}"})
                 continue
-            seen[str(output)] = key
+            seen[str(output)] = label
+            # The shard key is the output's relative name, not the input path: farm machines that mount the
+            # clips at different places still split the same jobs the same way.
+            key = stem
             digest = int(hashlib.sha1(key.encode("utf-8")).hexdigest()[:12], 16)
             if digest % count == index:
                 jobs.append(Job(str(path), clip, str(output), key))
@@ -211,8 +214,9 @@ def _core_slices(jobs: int, threads: int) -> list[list[int]] | None:
 class Progress:
     """A bar on a terminal, plain lines otherwise (CI logs)."""
 
-    def __init__(self, total: int, stream=sys.stderr):
-        self.total, self.done, self.stream = total, 0, stream
+    def __init__(self, total: int, stream=None):
+        # sys.stderr looked up now, not at import: a caller may have redirected it since.
+        self.total, self.done, self.stream = total, 0, sys.stderr if stream is None else stream
         self.tty = hasattr(stream, "isatty") and stream.isatty()
         self.start = time.time()
 
@@ -240,7 +244,15 @@ def run_batch(sources: list[str], settings: BatchSettings, shard: tuple[int, int
     jobs, bad = plan_jobs(sources, settings.out, settings.format, shard)
     report = BatchReport(settings=asdict(settings), shard=f"{shard[0]}/{shard[1]}")
     report.failed.extend(bad)
-    deps = [settings.target, settings.model, settings.mapping]
+    model = settings.model
+    if model is None and settings.method == "moma":
+        # The bundled model is a dependency too: a new default model redoes the outputs.
+        from .session import default_model_path
+        try:
+            model = str(default_model_path())
+        except MomaError:
+            model = None  # every job will say so
+    deps = [settings.target, model, settings.mapping]
     todo = []
     for job in jobs:
         if not settings.force and up_to_date(job, deps):
