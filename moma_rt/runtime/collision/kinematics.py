@@ -122,6 +122,10 @@ class FramePose:
                 sub[p, i] = True
                 p = var_parent[p]
         self.subtree = sub
+        self._level_parents = [(lv, self.var_parent[lv]) for lv in self.levels]
+        self._local_h = np.zeros((nv, 4, 4))
+        self._local_h[:, :3, 3] = self.rel_pos
+        self._local_h[:, 3, 3] = 1.0
         # Every joint relative to its anchor, for whole-skeleton transforms.
         a = anchor
         self.anchor_rot = np.einsum("nji,njk->nik", w_ext[a], self.base_rot)
@@ -148,15 +152,15 @@ class FramePose:
         """
         nv = self.variable.shape[0]
         e_rot, jac = exp_and_right_jacobian(np.asarray(delta, dtype=np.float64).reshape(nv, 3))
-        local = self.rel_rot @ e_rot
-        rot = np.empty((nv + 1, 3, 3))
-        pos = np.empty((nv + 1, 3))
-        rot[nv] = np.eye(3)
-        pos[nv] = 0.0
-        for level in self.levels:
-            par = self.var_parent[level]
-            rot[level] = rot[par] @ local[level]
-            pos[level] = pos[par] + np.einsum("nij,nj->ni", rot[par], self.rel_pos[level])
+        # Homogeneous 4x4 transforms: one matrix product per tree level.
+        local = self._local_h.copy()
+        np.matmul(self.rel_rot, e_rot, out=local[:, :3, :3])
+        h = np.empty((nv + 1, 4, 4))
+        h[nv] = np.eye(4)
+        for level, par in self._level_parents:
+            h[level] = h[par] @ local[level]
+        rot = h[:, :3, :3]
+        pos = h[:, :3, 3]
         return dict(rot=rot, pos=pos, jac=jac)
 
     def all_joints(self, state: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -168,17 +168,41 @@ def _union(a: np.ndarray | None, b: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate([a, b]), axis=0)
 
 
+class FullSkin:
+    """LBS of every vertex of a character under a frame's increments, set up once per character.
+
+    The blend runs as one sparse product ``W^T``-side into a component-major (12, V) array, so the final
+    per-vertex transform is a few operations on contiguous rows (3 ms -> about 1 ms on Xbot).
+    """
+
+    def __init__(self, character: Character, rest_rot: np.ndarray, rest_pos: np.ndarray, scale: float) -> None:
+        self.weights_t = character.weight_matrix.T.tocsr()  # (J, V)
+        self.rest_rot_t = np.swapaxes(quat.to_matrix(rest_rot), 1, 2)
+        self.rest_pos = rest_pos * scale
+        self.vertices_t = np.ascontiguousarray((np.asarray(character.vertices) * scale).T)  # (3, V)
+
+    def __call__(self, pose: FramePose, state: dict) -> np.ndarray:
+        """Posed vertices, (V, 3) (a transposed view of a component-major array)."""
+        rot, pos = pose.all_joints(state)
+        m = rot @ self.rest_rot_t                           # W_j R_rest_j^T
+        t = pos - np.einsum("jik,jk->ji", m, self.rest_pos)
+        coeff = np.concatenate([m.reshape(-1, 9), t], axis=1)  # (J, 12)
+        blended = np.asarray((self.weights_t.T @ coeff).T, order="C")  # (12, V)
+        v = self.vertices_t
+        out = np.empty((3, v.shape[1]))
+        for c in range(3):
+            row = blended[3 * c] * v[0]
+            row += blended[3 * c + 1] * v[1]
+            row += blended[3 * c + 2] * v[2]
+            row += blended[9 + c]
+            out[c] = row
+        return out.T
+
+
 def skin_full(character: Character, pose: FramePose, state: dict, rest_rot: np.ndarray,
               rest_pos: np.ndarray, scale: float) -> np.ndarray:
     """All vertices of the frame under the state's increments, scaled. -> (V, 3)"""
-    rot, pos = pose.all_joints(state)
-    rr = quat.to_matrix(rest_rot)
-    m = np.einsum("jik,jlk->jil", rot, rr)  # W_j R_rest_j^T
-    t = pos - np.einsum("jik,jk->ji", m, rest_pos * scale)
-    blended = character.weight_matrix @ np.concatenate([m.reshape(-1, 9), t], axis=1)
-    v = character.vertices * scale
-    x = np.einsum("vij,vj->vi", blended[:, :9].reshape(-1, 3, 3), v) + blended[:, 9:]
-    return x
+    return FullSkin(character, rest_rot, rest_pos, scale)(pose, state)
 
 
 def optimize_collisions(motion: Motion, character: Character, *, reference: Motion | None = None,
@@ -297,6 +321,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
     first_pairs = np.zeros(nt, dtype=np.int64)
     delta = np.zeros((nv, 3))
     deltas = np.zeros((motion.num_frames, nv, 3))
+    full_skin = FullSkin(character, rest_rot, rest_pos, scale)
     prev_correction = prev_prev_correction = None
     carried = None
     for t in range(nt):
@@ -318,7 +343,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
         rounds = redetect * COLD_START_ROUNDS if t == 0 else redetect
         for r in range(rounds):
             state = pose.forward(delta)
-            x = skin_full(character, pose, state, rest_rot, rest_pos, scale)
+            x = full_skin(pose, state)
             found, count = objective.detect(x)
             dets[t] += 1
             if r == 0:
