@@ -131,6 +131,7 @@ def run_case(target, source, clip, frames, methods, cache, options):
                                    if mse_src_in and mse_src_out is not None else None),
                    jitter=jitter(out, motion) if motion.num_frames >= 4 else float("nan"),
                    ms_per_frame=s["ms_per_frame"], ms_median=float(np.median(rep.ms_per_frame)),
+                   ms_steady=float(np.mean(rep.ms_per_frame[1:])) if motion.num_frames > 1 else s["ms_per_frame"],
                    collisions_before=s["collisions_before"], collisions_after=s["collisions_after"],
                    iterations=s["iterations"], detections=s["detections"], load=os.getloadavg()[0],
                    per_frame=dict(ms=rep.ms_per_frame.tolist(), collisions=rep.collisions_before.tolist()))
@@ -140,8 +141,8 @@ def run_case(target, source, clip, frames, methods, cache, options):
 
 
 HEADER = ("| target (faces) | input | method | frames | coll./frame before -> after | FIE % before -> after "
-          "(change) | MSE vs input | MSE vs source before -> after (change) | jitter | ms/frame (median) | "
-          "iters | det. | load |")
+          "(change) | MSE vs input | MSE vs source before -> after (change) | jitter | ms/frame: mean, median, "
+          "mean without the cold first frame | iters | det. | load |")
 RULE = "|" + "---|" * 13
 
 
@@ -152,7 +153,8 @@ def format_row(r) -> str:
     return (f"| {r['target']} ({r['faces']}) | {r['input']} | {r['method']} | {r['frames']} | "
             f"{r['collisions_before']:.0f} -> {r['collisions_after']:.1f} | "
             f"{r['fie_before']:.3f} -> {r['fie_after']:.3f} ({r['fie_change']:+.0f}%) | {r['mse_vs_input']:.2e} | "
-            f"{src} | {r['jitter']:.2f} | {r['ms_per_frame']:.1f} ({r['ms_median']:.1f}) | {r['iterations']:.1f} | "
+            f"{src} | {r['jitter']:.2f} | {r['ms_per_frame']:.1f}, {r['ms_median']:.1f}, {r['ms_steady']:.1f} | "
+            f"{r['iterations']:.1f} | "
             f"{r['detections']:.2f} | {r['load']:.1f} |")
 
 
@@ -298,6 +300,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write collision_results.md/.json and PNGs here")
     ap.add_argument("--no-sweep", action="store_true")
     ap.add_argument("--methods", default="face,vertex")
+    ap.add_argument("--low-lambda", type=float, default=None,
+                    help="also run the face method at this lambda on every case (full mode default 0.1)")
     ap.add_argument("--detect", action="store_true", help="only compare detection algorithms")
     args = ap.parse_args(argv)
     if not (data_dir() / "characters").is_dir():
@@ -318,11 +322,17 @@ def main(argv=None) -> int:
     print(RULE)
     rows = []
     start = time.perf_counter()
+    low = args.low_lambda if args.low_lambda is not None else (None if args.quick else 0.1)
     for case in cases:
         rows.extend(run_case(*case, frames, methods, cache, options))
+        if low is not None and "face" in methods:
+            extra = run_case(*case, frames, ["face"], cache, dict(options, lam=low))
+            for r in extra:
+                r["method"] = f"face, lam {low:g}"
+            rows.extend(extra)
     sweep = None
     if not args.no_sweep:
-        lams = (0.3, 0.9) if args.quick else (0.3, 0.5, 0.7, 0.9)
+        lams = (0.3, 0.9) if args.quick else (0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
         sweep = lambda_sweep(lams, frames, cache, options)
     print(f"total {time.perf_counter() - start:.1f} s; load average at end: {os.getloadavg()}")
     if args.out is not None:

@@ -1,10 +1,11 @@
-"""Per-frame self-collision detection on a skinned mesh, between body parts that may collide.
+"""Per-frame self-collision detection on a skinned mesh, between faces that may be penalised.
 
-Pipeline per frame: face bounding boxes; part boxes; the part pairs that are allowed and whose boxes
-overlap; for each such pair, the faces of either part inside the two boxes' intersection; a bipartite
-sort-and-sweep along the intersection's longest axis; the full box test; the rest-contact filter; and the
-exact triangle-triangle test (:func:`geometry.triangles_intersect`). Faces are stored sorted by part so a
-part's faces are one contiguous slice.
+Pipeline per frame: face bounding boxes (component-major); joint boxes (faces are stored sorted by their
+dominant joint, so a joint's faces are one contiguous slice); the allowed joint pairs whose boxes overlap;
+for each, the faces of either joint inside the two boxes' intersection; a bipartite sort-and-sweep along
+that region's longest axis and the full box test; the rest-contact filter; and the exact
+triangle-triangle test (:func:`geometry.triangles_intersect`). docs/collision.md has the measurements
+behind this choice.
 """
 
 from __future__ import annotations
