@@ -18,8 +18,10 @@ Variables are rotation-vector increments on the variable joints, each component 
 ``max_angle``, warm-started from the previous frame's solution; one solve moves them at most
 ``step_bound`` (a trust region). The penalty's pair set is detected at the current iterate and held fixed
 within one ``scipy.optimize.minimize(method="L-BFGS-B", jac=True)`` solve; detection and solve repeat up to
-``redetect`` times per frame (three times as many on the first, cold frame), stopping early once no pair
-is left, and each round's pairs join the set. After the last frame the increments are smoothed over time
+``redetect`` times per frame (three times as many on the first, cold frame), each round's pairs joining
+the set; every solve is checked by the next detection, which undoes it when it left more colliding pairs
+than before (then the frame stops), and the frame stops early once no more than ``pair_tolerance`` pairs
+are left. After the last frame the increments are smoothed over time
 with a short Gaussian (``smooth_frames``).
 """
 
@@ -341,18 +343,25 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
         # The first frame starts cold, from no correction: it gets more rounds, so the clip does not open
         # with a ramp of corrections over its first frames (a jerk the jitter metric sees).
         rounds = redetect * COLD_START_ROUNDS if t == 0 else redetect
-        for r in range(rounds):
+        best_count, best_delta = None, delta
+        solved = False
+        for r in range(rounds + 1):
             state = pose.forward(delta)
             x = full_skin(pose, state)
             found, count = objective.detect(x)
             dets[t] += 1
             if r == 0:
                 first_pairs[t] = count
-            if count == 0 and (r > 0 or not np.any(delta)):
+            if best_count is not None and count > best_count:
+                # The last solve traded its pairs for more elsewhere: undo it and stop.
+                delta = best_delta
                 break
-            if r > 0 and count <= pair_tolerance:
-                # A few stubborn pairs are not worth another detection and solve (the next frame, warm
-                # started from here, sees them again).
+            best_count, best_delta = count, delta
+            if r == rounds or (count == 0 and (solved or not np.any(delta))):
+                break
+            if solved and count <= pair_tolerance:
+                # A few stubborn pairs are not worth another solve (the next frame, warm started from
+                # here, sees them again).
                 break
             pairs = _union(pairs, found)
             plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale, x)
@@ -373,10 +382,9 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                            options=dict(maxiter=max_iter if plan is not None else RELAX_ITER, maxcor=10,
                                         ftol=_FTOL, gtol=_GTOL))
             delta = res.x.reshape(nv, 3)
+            solved = True
             iters[t] += int(res.nit)
             evals[t] += int(res.nfev)
-            if count == 0:
-                break
         carried = pairs if pairs is not None else None
         deltas[t] = delta
         out_rot[t] = pose.rotations_with(delta)
