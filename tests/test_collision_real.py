@@ -153,3 +153,14 @@ def test_optimizer_removes_most_collisions_on_a_real_walk(data):
     assert np.allclose(out.rotations[:, fingers], m.rotations[:, fingers])
     vout, vrep = optimize_collisions(m, c, model=model, method="vertex", redetect=1)
     assert vrep.method == "vertex" and vout.rotations.shape == m.rotations.shape
+
+
+def test_a_solve_that_makes_things_worse_is_undone(data):
+    # RobotExpressive's rigid parts: an unchecked first solve here went from 12 colliding pairs to over 180.
+    path = str(data / "characters/quaternius/RobotExpressive.glb")
+    c = _character(path)
+    m = _motion(path, "Dance").slice(0, 2)
+    out, rep = optimize_collisions(m, c, model=_model(path), smooth_frames=0)
+    # (+1: a frame left as it was can still flip one touching pair, the output's rotations being
+    # renormalised to the last bit.)
+    assert np.all(rep.collisions_after <= rep.collisions_before + 1)
