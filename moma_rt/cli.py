@@ -2,6 +2,7 @@
 
     moma-rt map CHARACTER_OR_CLIP [--mapping FILE]   how the joints map onto the super-skeleton
     moma-rt info [MODEL]                             what a model's metadata says (default: bundled model)
+    moma-rt preview RESULT --png out.png [--source CLIP] [--target CHARACTER]   a contact sheet of a result
 """
 
 from __future__ import annotations
@@ -59,6 +60,26 @@ def _info(args) -> int:
     return 0
 
 
+def _frames(text: str):
+    """``--frames``: a count ("4") or frame indices ("0,10,20")."""
+    try:
+        return [int(x) for x in text.split(",")] if "," in text else int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"frames must be a count or indices like 0,10,20, got {text!r}") from None
+
+
+def _preview(args) -> int:
+    from .runtime.preview import preview_files
+
+    warnings.simplefilter("ignore", UserWarning)
+    info = preview_files(args.result, args.png, target=args.target, source=args.source, source_clip=args.source_clip,
+                         before=args.before, model=args.model, method=args.method, frames=args.frames,
+                         clip=args.clip)
+    rows = ", ".join(f"{k}: {sum(v) / len(v):.1f} colliding pairs per frame" for k, v in info["collisions"].items())
+    print(f"wrote {args.png}: frames {info['frames']}; {rows} ({info['seconds']:.1f} s)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="moma-rt", description="moma-rt tools")
     sub = p.add_subparsers(dest="command", required=True)
@@ -68,9 +89,20 @@ def main(argv: list[str] | None = None) -> int:
     i = sub.add_parser("info", help="print a model's metadata")
     i.add_argument("model", nargs="?", default=None, help="an .onnx model (default: the bundled one)")
     i.add_argument("--json", action="store_true", help="also print the training summary as JSON")
+    v = sub.add_parser("preview", help="draw a contact sheet (PNG) of a retargeted clip")
+    v.add_argument("result", help="the retargeted clip: GLB/glTF (holds the character), BVH or NPZ")
+    v.add_argument("--png", required=True, help="the PNG to write")
+    v.add_argument("--target", default=None, help="the character (needed for a BVH/NPZ result)")
+    v.add_argument("--clip", default=None, help="clip name of a glTF result (default: the last, the retargeted one)")
+    v.add_argument("--source", default=None, help="the source clip: drawn, and retargeted without the optimizer")
+    v.add_argument("--source-clip", default=None, help="clip name of a glTF source")
+    v.add_argument("--before", default=None, help="the result without optimization, as a file")
+    v.add_argument("--model", default=None, help="model for the re-run without the optimizer (default: bundled)")
+    v.add_argument("--method", choices=("moma", "copy"), default="moma", help="method of that re-run")
+    v.add_argument("--frames", type=_frames, default=4, help="a count (default 4) or indices like 0,10,20")
     args = p.parse_args(argv)
     try:
-        return {"map": _map, "info": _info}[args.command](args)
+        return {"map": _map, "info": _info, "preview": _preview}[args.command](args)
     except MomaError as exc:
         print(f"moma-rt: {exc}", file=sys.stderr)
         return 1
