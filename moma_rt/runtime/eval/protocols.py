@@ -358,12 +358,18 @@ def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
 # P3
 
 def _row_metrics(out: Motion, reference: Motion, rig: CanonicalRig, fie_frames: np.ndarray, feet) -> dict:
+    """Table 1 columns of one motion. MSE and jitter are over the joints that fill a slot (the root kept for
+    the alignment): helpers (IK targets, weapon sockets) follow their parent in a retargeted clip, but move
+    on their own in a clip on its own rig, and would measure the helpers, not the body."""
     p, r = _positions(out), _positions(reference)
+    body = np.flatnonzero(rig.mapping.joint_slots >= 0)
+    body = np.union1d([0], body)
+    p, r = p[:, body], r[:, body]
     mse = _mse(p, r, rig.height)
     fie = float(np.mean(fie_frames))
     return {"mse": mse, "fie": fie, "sce": metrics.sce(mse, fie),
             "jitter": _finite(metrics.jitter(p, r, fps=out.fps)) if out.num_frames >= 4 else None,
-            "foot_skate": metrics.foot_skate(p, height=rig.height, feet=feet, fps=out.fps)}
+            "foot_skate": metrics.foot_skate(_positions(out), height=rig.height, feet=feet, fps=out.fps)}
 
 
 def run_p3(clips: list[ClipRef], characters: list[CharacterRef], ctx: EvalContext, max_frames: int | None,
