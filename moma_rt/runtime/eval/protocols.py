@@ -49,7 +49,7 @@ def _finger_slot(slots, s: int) -> bool:
 
 # P1 variants: which slots the poorer source loses (a predicate on slot index).
 def _p1_distal(slots, s: int) -> bool:
-    """Spine link, finger links 2 and 3, toes, head end: the first finger link stays."""
+    """spine1, finger links 2 and 3, toes and head end (the first finger link stays)"""
     name = slots.names[s]
     if _finger_slot(slots, s):
         return chain_of(slots, s) + "1" not in name
@@ -57,7 +57,7 @@ def _p1_distal(slots, s: int) -> bool:
 
 
 def _p1_no_fingers(slots, s: int) -> bool:
-    """All finger links, plus the same spine link, toes and head end."""
+    """every finger link, spine1, toes and head end"""
     return _finger_slot(slots, s) or _p1_distal(slots, s)
 
 
