@@ -19,8 +19,8 @@ Variables are rotation-vector increments on the variable joints, each component 
 ``step_bound`` (a trust region). The penalty's pair set is detected at the current iterate and held fixed
 within one ``scipy.optimize.minimize(method="L-BFGS-B", jac=True)`` solve; detection and solve repeat up to
 ``redetect`` times per frame (three times as many on the first, cold frame), each round's pairs joining
-the set; every solve is checked by the next detection, which undoes it when it left more colliding pairs
-than before (then the frame stops), and the frame stops early once no more than ``pair_tolerance`` pairs
+the set; every solve is checked by the next detection, which undoes it when it left clearly more
+colliding pairs than before (then the frame stops), and the frame stops early once no more than ``pair_tolerance`` pairs
 are left. After the last frame the increments are smoothed over time
 with a short Gaussian (``smooth_frames``).
 """
@@ -54,6 +54,10 @@ DEFAULT_REACH = 0.5
 COLD_START_ROUNDS = 3
 # A frame without collisions only relaxes toward the reference: a few iterations, finished over frames.
 RELAX_ITER = 5
+# A solve is undone when it leaves more than WORSE_FACTOR times the colliding pairs plus WORSE_MARGIN: a
+# safety net for solves that push into new contacts, not a tie-breaker.
+WORSE_FACTOR = 3.0
+WORSE_MARGIN = 20
 DEFAULT_SMOOTH_FRAMES = 1.5
 DEFAULT_PAIR_TOLERANCE = 2
 _FTOL = 1e-6
@@ -344,7 +348,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
         # with a ramp of corrections over its first frames (a jerk the jitter metric sees).
         rounds = redetect * COLD_START_ROUNDS if t == 0 else redetect
         best_count, best_delta = None, delta
-        solved = False
+        solved = penalised = False
         for r in range(rounds + 1):
             state = pose.forward(delta)
             x = full_skin(pose, state)
@@ -352,11 +356,13 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
             dets[t] += 1
             if r == 0:
                 first_pairs[t] = count
-            if best_count is not None and count > best_count:
-                # The last solve traded its pairs for more elsewhere: undo it and stop.
+            if penalised and count > WORSE_FACTOR * best_count + WORSE_MARGIN:
+                # The last solve traded its pairs for clearly more elsewhere: undo it and stop. (A solve
+                # without pairs only relaxes toward the reference; what it uncovers is solved next.)
                 delta = best_delta
                 break
-            best_count, best_delta = count, delta
+            if best_count is None or count <= best_count or not penalised:
+                best_count, best_delta = count, delta
             if r == rounds or (count == 0 and (solved or not np.any(delta))):
                 break
             if solved and count <= pair_tolerance:
@@ -383,8 +389,12 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                                         ftol=_FTOL, gtol=_GTOL))
             delta = res.x.reshape(nv, 3)
             solved = True
+            penalised = plan is not None
             iters[t] += int(res.nit)
             evals[t] += int(res.nfev)
+            if not penalised:
+                # Only relaxed toward the reference: the next frame's detection sees what that uncovered.
+                break
         carried = pairs if pairs is not None else None
         deltas[t] = delta
         out_rot[t] = pose.rotations_with(delta)
