@@ -114,7 +114,13 @@ def to_torch(batch: Batch) -> dict[str, torch.Tensor]:
 def prepare_dataset(cfg: TrainConfig, data: Path, cache_dir: Path, log) -> Dataset:
     split = Split.load(cfg.split) if cfg.split else default_split()
     import hashlib
-    key = hashlib.sha1(json.dumps([split.to_dict(), cfg.fps, cfg.limit_per_group], sort_keys=True).encode()).hexdigest()[:10]
+    # The cache is derived data: key it on everything that shapes it, the slot set and canonicalisation
+    # code included, so a change there cannot feed a stale cache to training.
+    from .. import canonical, features, slots as slots_module
+    sources = [Path(m.__file__).read_bytes() for m in (canonical, features, slots_module)]
+    sources.append(slots_module.SLOTS_FILE.read_bytes())
+    key = hashlib.sha1(json.dumps([split.to_dict(), cfg.fps, cfg.limit_per_group], sort_keys=True).encode()
+                       + b"".join(sources)).hexdigest()[:10]
     cache = cache_dir / f"dataset_{key}.npz"
     if cache.exists():
         log(f"dataset: cached {cache}")
