@@ -56,8 +56,8 @@ COLD_START_ROUNDS = 3
 RELAX_ITER = 5
 # A solve is undone when it leaves more than WORSE_FACTOR times the colliding pairs plus WORSE_MARGIN: a
 # safety net for solves that push into new contacts, not a tie-breaker.
-WORSE_FACTOR = 3.0
-WORSE_MARGIN = 20
+WORSE_FACTOR = 1.5
+WORSE_MARGIN = 5
 DEFAULT_SMOOTH_FRAMES = 1.5
 DEFAULT_PAIR_TOLERANCE = 2
 _FTOL = 1e-6
