@@ -607,7 +607,7 @@ def run_p4(clip: ClipRef, target: CharacterRef | None, ctx: EvalContext, frames:
     single = session if session.threads == 1 else ModelSession(session.path, threads=1)
     out["onnxruntime_fps_1thread"] = ort_speed(single)[0]
     ckpt = find_checkpoint(session.path, checkpoint)
-    out["torch"] = _torch_speed(batches, ort_first, frames, repeats, ckpt, str(session.path))
+    out["torch"] = _torch_speed(batches, ort_first, frames, repeats, ckpt, str(session.path), session.threads)
     if out["torch"].get("fps"):
         out["onnxruntime_over_torch"] = out["onnxruntime_fps"] / out["torch"]["fps"]
     if target is not None:
@@ -616,12 +616,11 @@ def run_p4(clip: ClipRef, target: CharacterRef | None, ctx: EvalContext, frames:
 
 
 def _torch_speed(batches, ort_first, frames: int, repeats: int, checkpoint: Path | None,
-                 model_path: str) -> dict:
+                 model_path: str, threads: int | None = None) -> dict:
     """Torch eager on the same weights and batches, when torch and the checkpoint are there.
 
-    The eval never imports torch itself (tests/test_torch_free.py): the checkpoint is loaded and its inputs
-    converted by ``moma_rt.export``, the one package that does, imported here lazily. Torch runs with its
-    default intra-op threads (the cores), as the onnxruntime session does by default.
+    The eval never imports torch itself (tests/test_torch_free.py): ``moma_rt.export.speed``, in the one
+    package that does, runs the checkpoint, imported here lazily, with the onnxruntime session's threads.
     """
     import importlib.util
 
@@ -629,30 +628,25 @@ def _torch_speed(batches, ort_first, frames: int, repeats: int, checkpoint: Path
         return {"skipped": "torch is not installed"}
     if checkpoint is None or not checkpoint.is_file():
         return {"skipped": f"no checkpoint beside {model_path} (give --checkpoint)"}
-    from types import SimpleNamespace
-
-    from ...export.train import load_checkpoint, to_torch
+    from ...export.speed import eager_runner
 
     try:
-        model, _ = load_checkpoint(checkpoint)
+        run_one = eager_runner(checkpoint, threads)
     except Exception as exc:  # torch raises its own types for unreadable files
         return {"skipped": f"cannot load {checkpoint}: {str(exc).splitlines()[0][:200]}"}
-    # Inference only: no autograd graph (what torch.inference_mode would give).
-    for p in model.parameters():
-        p.requires_grad_(False)
-    feeds = [to_torch(SimpleNamespace(rotations=r, source_mask=m, target_static=t)) for r, m, t in batches]
-    first = model(**feeds[0]).numpy()
+    first = run_one(*batches[0])
     diff = float(np.abs(first - ort_first).max())
     if not diff <= 1e-3:
         return {"skipped": f"{checkpoint} is not the model's weights (max |difference| {diff:.3g})",
                 "checkpoint": str(checkpoint)}
 
     def run():
-        for f in feeds:
-            model(**f)
+        for b in batches:
+            run_one(*b)
 
     seconds = _median_time(run, repeats)
-    return {"fps": frames / seconds, "checkpoint": str(checkpoint), "max_abs_difference": diff}
+    return {"fps": frames / seconds, "checkpoint": str(checkpoint), "max_abs_difference": diff,
+            "threads": threads}
 
 
 def _end_to_end(clip: ClipRef, target: CharacterRef, ctx: EvalContext, max_frames: int | None) -> dict:
