@@ -76,3 +76,14 @@ def test_bad_arguments(chain):
     from moma_rt.character import Character
     with pytest.raises(InvalidDataError):
         optimize_collisions(m, Character(chain.skeleton))
+
+
+def test_no_variable_joints_leaves_the_motion_as_it_is(chain):
+    m = bend_motion(chain, [65.0, 66.0])
+    out, rep = optimize_collisions(m, chain, variable_joints=[])
+    assert np.array_equal(out.rotations, m.rotations)
+    assert np.array_equal(rep.collisions_after, rep.collisions_before) and rep.collisions_before.min() > 0
+    with pytest.raises(InvalidDataError):
+        optimize_collisions(m, chain, variable_joints=["no_such_joint"])
+    with pytest.raises(InvalidDataError):
+        optimize_collisions(m, chain, variable_joints=[99])

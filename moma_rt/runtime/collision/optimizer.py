@@ -300,7 +300,13 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
     if variable_joints is None:
         variable = default_variable_joints(skel)
     else:
-        variable = np.unique([skel.index(v) if isinstance(v, str) else int(v) for v in variable_joints])
+        try:
+            variable = np.unique(np.array([skel.index(v) if isinstance(v, str) else int(v)
+                                           for v in variable_joints], dtype=np.int64))
+        except KeyError as exc:
+            raise InvalidDataError(f"variable_joints: {exc.args[0]}") from None
+        if variable.size and (variable.min() < 0 or variable.max() >= skel.num_joints):
+            raise InvalidDataError(f"variable_joints name joints outside 0..{skel.num_joints - 1}")
     sigma = DEFAULT_SIGMA if sigma is None else float(sigma)
     if method == "face":
         objective = FaceObjective(model, sigma, pair_set, variable, reach)
@@ -326,6 +332,9 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
     dets = np.zeros(nt, dtype=np.int64)
     first_pairs = np.zeros(nt, dtype=np.int64)
     delta = np.zeros((nv, 3))
+    if nv == 0:
+        # Nothing may move: the motion comes back as it is, with its collisions measured.
+        redetect = 0
     deltas = np.zeros((motion.num_frames, nv, 3))
     full_skin = FullSkin(character, rest_rot, rest_pos, scale)
     prev_correction = prev_prev_correction = None
