@@ -60,11 +60,17 @@ def joint_distances(skeleton: Skeleton) -> np.ndarray:
 
 
 def normalise_groups(skeleton: Skeleton, joint_groups) -> np.ndarray:
-    """Part id per joint as consecutive integers 0..G-1 (default: each joint its own part). (J,) int"""
+    """Part id per joint as consecutive integers 0..G-1 (default: each joint its own part). (J,) int
+
+    ``joint_groups`` may hold any labels (ints, slot group names; None counts as one label of its own).
+    """
     nj = skeleton.num_joints
     if joint_groups is None:
         return np.arange(nj, dtype=np.int64)
     groups = np.asarray(joint_groups).reshape(-1)
+    if groups.dtype == object:
+        # Mixed labels (slot group names, None for unmapped joints): compare them as text.
+        groups = np.asarray([str(g) for g in groups])
     if groups.shape[0] != nj:
         raise InvalidDataError(f"joint_groups must give one part per joint ({nj}), got {groups.shape[0]}")
     _, ids = np.unique(groups, return_inverse=True)
