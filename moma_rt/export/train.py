@@ -3,9 +3,10 @@
     moma-train --config models/train_config.json --out runs/default          # start, or resume if there
     moma-train --config tests/tiny_config.json --out /tmp/tiny --max-steps 20
 
-Runs on the CPU. Checkpoints (``checkpoint.pt``, plus ``best.pt`` by validation loss) are written every
-``checkpoint_minutes`` and at the end; a run restarted with the same ``--out`` resumes from its checkpoint.
-The log is ``train.log`` (one JSON object per line) in the run folder.
+Runs on the CPU. The budget (``max_minutes``) counts CPU time over the configured threads, so sharing the
+machine slows a run down but does not shorten its training. Checkpoints (``checkpoint.pt``, plus ``best.pt``
+by validation loss) are written every ``checkpoint_minutes`` and at the end; a run restarted with the same
+``--out`` resumes from its checkpoint. The log is ``train.log`` (one JSON object per line) in the run folder.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup_steps: int = 200
     max_steps: int = 20000
-    max_minutes: float = 110.0
+    max_minutes: float = 110.0  # compute budget: CPU minutes divided by `threads`
     rotation_weight: float = 0.5
     grad_clip: float = 1.0
     checkpoint_minutes: float = 5.0
@@ -180,22 +181,29 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
     limit = min(cfg.max_steps, max_steps) if max_steps else cfg.max_steps
     start = time.time()
     last_ckpt = time.time()
+    cpu_start = time.process_time()
+
+    def budget_minutes() -> float:
+        # The budget is compute, not wall time: CPU seconds over the configured threads, so a run sharing
+        # the machine with other work trains the same amount (it just takes longer).
+        return elapsed_before / 60.0 + (time.process_time() - cpu_start) / max(cfg.threads, 1) / 60.0
 
     def save(path: Path, val: float | None):
         meta = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
                 "config": cfg.to_dict(), "model_config": cfg.model.to_dict(), "slots": slots.to_json(),
                 "data_summary": summary, "split": ds.split.to_dict(), "best_validation": best,
-                "validation": val, "train_seconds": elapsed_before + time.time() - start}
+                "validation": val, "train_seconds": budget_minutes() * 60.0,
+                "wall_seconds": time.time() - start}
         tmp = path.with_suffix(".tmp")
         torch.save(meta, tmp)
         os.replace(tmp, path)
 
     val = None
     while step < limit:
-        if (time.time() - start + elapsed_before) / 60.0 > cfg.max_minutes:
-            log(f"time limit of {cfg.max_minutes} minutes reached")
+        minutes = budget_minutes()
+        if minutes > cfg.max_minutes:
+            log(f"compute budget of {cfg.max_minutes} minutes on {cfg.threads} threads reached")
             break
-        minutes = (time.time() - start + elapsed_before) / 60.0
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg, minutes)
         batch = to_torch(train_sampler.sample(cfg.batch_size))
@@ -209,13 +217,13 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         step += 1
         if step % 25 == 0:
             record(step=step, lr=opt.param_groups[0]["lr"], **{k: float(v) for k, v in loss.items()},
-                   seconds=round(elapsed_before + time.time() - start, 1))
+                   budget_seconds=round(budget_minutes() * 60.0, 1), wall_seconds=round(time.time() - start, 1))
         if step % cfg.validate_every == 0 or step == limit:
             val = validate(model, val_batches, cfg.rotation_weight)
             record(step=step, validation=val)
             log(f"step {step}: train {float(loss['total']):.5f} (pos {float(loss['position']):.5f}), "
                 f"validation {val['total']:.5f} (pos {val['position']:.5f}), "
-                f"{(time.time() - start) / 60:.1f} min")
+                f"{budget_minutes():.1f} budget min, {(time.time() - start) / 60:.1f} wall min")
             if val["total"] < best:
                 best = val["total"]
                 save(out / "best.pt", val)
