@@ -30,8 +30,9 @@ class CollisionModel:
         neighbour_hops: faces whose joints are within this many hops in the skeleton are never penalised
             (2: parent, child, grandparent, grandchild and siblings).
         excluded_pairs: user pairs of joints (names or indices) whose parts are never penalised.
-        rest_pose: (world_rot (J, 4), world_pos (J, 3)) of the pose whose contacts are filtered out;
-            default the skeleton's rest pose.
+        rest_pose: (world_rot (J, 4), world_pos (J, 3)) of the pose whose contacts are filtered out, or a
+            list of such poses (contacts of any of them are filtered: the bind pose and the canonical
+            T-pose, say); default the skeleton's rest pose.
         rest_margin: also filter face pairs that come within about this distance in the rest pose
             (both meshes pushed out along vertex normals by half of it), as a fraction of the height.
 
@@ -73,15 +74,23 @@ class CollisionModel:
         self.valid = areas > 1e-12 * max(self.height, 1e-12) ** 2
         self._valid_sorted = self.valid[self.order]
         if rest_pose is None:
-            rest_vertices = np.asarray(character.vertices)
+            poses = [None]
+        elif isinstance(rest_pose, list):
+            poses = rest_pose
         else:
-            rest_vertices = character.skin(np.asarray(rest_pose[0]), np.asarray(rest_pose[1]))
-        self.rest_vertices = rest_vertices
+            poses = [rest_pose]
         self.rest_pairs = np.zeros(0, dtype=np.int64)
-        keys = [self._shared_vertex_pairs(), self._pair_keys(self._detect(rest_vertices, filter_rest=False))]
-        if rest_margin > 0:
-            push = 0.5 * rest_margin * self.height * vertex_normals(rest_vertices, self.faces)
-            keys.append(self._pair_keys(self._detect(rest_vertices + push, filter_rest=False)))
+        keys = [self._shared_vertex_pairs()]
+        for pose in poses:
+            if pose is None:
+                rest_vertices = np.asarray(character.vertices)
+            else:
+                rest_vertices = character.skin(np.asarray(pose[0]), np.asarray(pose[1]))
+            keys.append(self._pair_keys(self._detect(rest_vertices, filter_rest=False)))
+            if rest_margin > 0:
+                push = 0.5 * rest_margin * self.height * vertex_normals(rest_vertices, self.faces)
+                keys.append(self._pair_keys(self._detect(rest_vertices + push, filter_rest=False)))
+        self.rest_vertices = rest_vertices
         self.rest_pairs = np.unique(np.concatenate(keys))
 
     # -- pair bookkeeping ------------------------------------------------------------------------------
