@@ -302,3 +302,41 @@ def test_user_errors_are_moma_errors(tiny, tmp_path):
         bad = motion.rotations.copy()
         bad[3, 2] = np.nan
         tiny.retarget(Motion(motion.skeleton, bad, motion.root_positions, motion.fps), target)
+
+
+def test_blocks_do_not_change_the_result(tiny, monkeypatch):
+    from moma_rt.runtime import network, retargeter
+
+    motion, target = _pair("bandai-xbot")
+    src = canonical_rig(motion.skeleton, motion=motion)
+    tgt = canonical_rig(target.skeleton)
+    rot = src.slot_rotations(motion)
+    whole = predict_slot_rotations(tiny.session, rot, src.present, tgt.static_token())
+    monkeypatch.setattr(network, "FINISH_BLOCK", 7)
+    blocked = predict_slot_rotations(tiny.session, rot, src.present, tgt.static_token())
+    np.testing.assert_array_equal(blocked, whole)
+    hips = np.zeros((rot.shape[0], 3))
+    one = retargeter._to_motion_in_blocks(tgt, whole, hips, motion.fps, "x", block=10**9)
+    many = retargeter._to_motion_in_blocks(tgt, whole, hips, motion.fps, "x", block=50)
+    assert many.num_frames == one.num_frames == motion.num_frames
+    np.testing.assert_allclose(many.rotations, one.rotations, atol=1e-14)
+    np.testing.assert_allclose(many.root_positions, one.root_positions, atol=1e-12)
+
+
+def test_network_stage_memory_is_the_output_plus_a_constant(tiny):
+    import tracemalloc
+
+    motion, target = _pair("bandai-xbot")
+    src = canonical_rig(motion.skeleton, motion=motion)
+    static = canonical_rig(target.skeleton).static_token()
+    clip = src.slot_rotations(motion)
+    extra = {}
+    for frames in (2000, 8000):
+        rot = np.concatenate([clip] * (frames // clip.shape[0] + 1))[:frames]
+        tracemalloc.start()
+        pred = predict_slot_rotations(tiny.session, rot, src.present, static)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        extra[frames] = peak - pred.nbytes
+    # Four times the frames, not more working memory beside the output (windows and blocks are bounded).
+    assert extra[8000] < 1.25 * extra[2000] + 2**20, extra

@@ -1,8 +1,8 @@
 """The network stage: a whole clip through the model in overlapping windows, streamed in batches.
 
-Windows of the model's W frames overlap by half; they go through onnxruntime ``batch_size`` at a time and
-are cross-faded into an output buffer as they come back, so memory holds one batch of windows plus the
-output, whatever the clip's length.
+Windows of the model's W frames overlap by half; their inputs are made ``batch_size`` windows at a time, go
+through onnxruntime and are cross-faded into the output buffer as they come back, so memory holds one batch
+of windows plus the output (and the caller's input), whatever the clip's length.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ import numpy as np
 from .. import features, quat
 from ..features import WindowPlan
 from .session import ModelSession
+
+FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
 
 
 def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, observed: np.ndarray,
@@ -33,7 +35,10 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     """
     t, s = slot_rotations.shape[:2]
     hips = session.info.slots.index("hips")
-    rot, mask, yaw = features.network_input(slot_rotations, observed, hips)
+    observed = np.asarray(observed, dtype=bool)
+    # The heading per frame is small (T, 4); the heading-free inputs are made per batch of windows, so no
+    # clip-long copy of the inputs exists besides the caller's. Same values as features.network_input.
+    yaw = features.heading(slot_rotations[:, hips])
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length
     static = np.broadcast_to(target_static.astype(np.float32), (batch_size, s, 4))
@@ -43,14 +48,18 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     for first in range(0, len(plan.starts), batch_size):
         starts = plan.starts[first:first + batch_size]
         idx = starts[:, None] + offsets[None]
-        out = session.run(rot[idx], mask[idx], static[: len(starts)])
+        rot, mask, _ = features.network_input(slot_rotations[idx.ravel()], observed, hips)
+        out = session.run(rot.reshape(idx.shape + (s, 4)), mask.reshape(idx.shape + (s,)), static[: len(starts)])
         for i, start in enumerate(starts):
             seg = out[i].astype(np.float64)
             sl = slice(int(start), int(start) + length)
             sign = np.where(np.sum(acc[sl] * seg, axis=-1, keepdims=True) < 0, -1.0, 1.0)
             acc[sl] += sign * seg * weights[first + i, :, None, None]
-    pred = quat.normalize(acc)
-    if keep_observed:
-        keep = np.asarray(observed, dtype=bool)
-        pred[:, keep] = features.remove_heading(slot_rotations, yaw)[:, keep]
-    return features.add_heading(pred, yaw)
+    # Finish in place, a block of frames at a time (every step is per frame).
+    for a in range(0, t, FINISH_BLOCK):
+        sl = slice(a, a + FINISH_BLOCK)
+        pred = quat.normalize(acc[sl])
+        if keep_observed:
+            pred[:, observed] = features.remove_heading(slot_rotations[sl], yaw[sl])[:, observed]
+        acc[sl] = features.add_heading(pred, yaw[sl])
+    return acc

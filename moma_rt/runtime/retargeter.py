@@ -29,6 +29,7 @@ from .session import ModelSession
 METHODS = ("moma", "copy")
 # The shape stage needs the body to be there: without these slots a target is not a character to fix.
 KEY_SLOTS = ("hips", "upper_leg_l", "upper_leg_r")
+TO_MOTION_BLOCK = 1024  # frames per block when the result is put back on the target rig
 
 
 @dataclass
@@ -94,6 +95,7 @@ class Retargeter:
         self.threads = threads
         self.batch_size = batch_size
         self._session: ModelSession | None = None
+        self._collision_models: dict = {}
 
     @property
     def session(self) -> ModelSession:
@@ -189,11 +191,14 @@ class Retargeter:
         t = time.perf_counter()
         pred = predict_slot_rotations(session, rotations, src.present, target_static(tgt),
                                       keep_observed=keep, batch_size=self.batch_size)
+        del rotations
         times["network"] = time.perf_counter() - t
         t = time.perf_counter()
-        full_world = motion.fk()
         # A relabelled rate (a file's 1/30 s stored as 0.0333333) keeps the frames one to one.
-        if at_rate.num_frames != motion.num_frames or abs(at_rate.fps - motion.fps) >= 1e-5 * motion.fps:
+        one_to_one = at_rate.num_frames == motion.num_frames and abs(at_rate.fps - motion.fps) < 1e-5 * motion.fps
+        full_world = world if one_to_one else motion.fk()
+        del world
+        if not one_to_one:
             # Back to the source's frame times: slerp between the network's frames.
             src_times = np.arange(motion.num_frames) * (session.fps / motion.fps)
             pred = interpolate_frames(pred, np.minimum(src_times, pred.shape[0] - 1), rotations=True)
@@ -203,18 +208,50 @@ class Retargeter:
         hips = src.hips_positions(motion, full_world)
         ground = ground_offset(full_world[1], src.height)
         hips = scale_root_motion(hips - np.array([0.0, ground, 0.0]), src, tgt)
-        out = tgt.to_motion(pred, hips, motion.fps, motion.name)
+        del full_world
+        out = _to_motion_in_blocks(tgt, pred, hips, motion.fps, motion.name)
         times["to_target"] = time.perf_counter() - t
         return out, times, keep
+
+    def collision_model(self, character: Character, rig: CanonicalRig):
+        """The character's collision model, built once and reused for every clip onto it.
+
+        Contacts of the bind pose and of the canonical T-pose are both never penalised: a sleeve resting on
+        an A-posed body, a hand touching a thigh in the T-pose."""
+        from .collision import CollisionModel
+
+        key = id(character)
+        cached = self._collision_models.get(key)
+        if cached is None or cached[0] is not character:
+            model = CollisionModel(character, joint_groups=joint_groups(rig),
+                                   rest_pose=[None, (rig.canonical_rest, rig.canonical_positions)])
+            cached = (character, model)
+            self._collision_models = {key: cached}  # one target at a time is the common case
+        return cached[1]
 
     def _optimize(self, motion: Motion, character: Character, rig: CanonicalRig, lam: float, options: dict):
         from .collision import optimize_collisions
 
-        rest = (rig.canonical_rest, rig.canonical_positions)
-        kwargs = dict(lam=lam, joint_groups=joint_groups(rig), rest_pose=rest,
-                      variable_joints=variable_joints(rig))
+        kwargs = dict(lam=lam, variable_joints=variable_joints(rig))
         kwargs.update(options)
+        if not any(k in kwargs for k in ("joint_groups", "rest_pose", "excluded_pairs", "model")):
+            kwargs["model"] = self.collision_model(character, rig)
         return optimize_collisions(motion, character, **kwargs)
+
+
+def _to_motion_in_blocks(rig: CanonicalRig, slot_rotations: np.ndarray, hips: np.ndarray, fps: float, name: str,
+                         block: int = TO_MOTION_BLOCK) -> Motion:
+    """``rig.to_motion`` a block of frames at a time (it works frame by frame), so its temporaries stay the
+    size of a block and not of the clip. (T, S, 4), (T, 3) -> Motion of T frames"""
+    t = slot_rotations.shape[0]
+    if t <= block:
+        return rig.to_motion(slot_rotations, hips, fps, name)
+    parts = [rig.to_motion(slot_rotations[a:a + block], hips[a:a + block], fps, name) for a in range(0, t, block)]
+    rotations = np.concatenate([p.rotations for p in parts])
+    root = np.concatenate([p.root_positions for p in parts])
+    translations = None if parts[0].translations is None else np.concatenate([p.translations for p in parts])
+    del parts
+    return Motion(rig.skeleton, rotations, root, fps, translations, name)
 
 
 def _mapping_report(rig: CanonicalRig) -> dict:
