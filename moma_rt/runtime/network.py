@@ -24,7 +24,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     Args:
         session: the model.
         slot_rotations: canonical source rotations at the model's frame rate (absent slots filled). (T, S, 4)
-        observed: slots the source has. (S,) bool
+        observed: slots the source has, (S,) bool, or per frame (T, S) bool (masked reconstruction).
         target_static: the target's static token. (S, 4)
         keep_observed: observed slots keep their input rotation; the network fills the others.
         batch_size: windows per onnxruntime call.
@@ -48,7 +48,9 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     for first in range(0, len(plan.starts), batch_size):
         starts = plan.starts[first:first + batch_size]
         idx = starts[:, None] + offsets[None]
-        rot, mask, _ = features.network_input(slot_rotations[idx.ravel()], observed, hips)
+        frames = idx.ravel()
+        seen = observed if observed.ndim == 1 else observed[frames]
+        rot, mask, _ = features.network_input(slot_rotations[frames], seen, hips)
         out = session.run(rot.reshape(idx.shape + (s, 4)), mask.reshape(idx.shape + (s,)), static[: len(starts)])
         for i, start in enumerate(starts):
             seg = out[i].astype(np.float64)
@@ -60,6 +62,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         sl = slice(a, a + FINISH_BLOCK)
         pred = quat.normalize(acc[sl])
         if keep_observed:
-            pred[:, observed] = features.remove_heading(slot_rotations[sl], yaw[sl])[:, observed]
+            given = features.remove_heading(slot_rotations[sl], yaw[sl])
+            keep = np.broadcast_to(observed if observed.ndim == 1 else observed[sl], given.shape[:2])
+            pred[keep] = given[keep]
         acc[sl] = features.add_heading(pred, yaw[sl])
     return acc
