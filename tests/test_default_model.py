@@ -17,7 +17,7 @@ from moma_rt import ModelError
 from moma_rt.paths import REPO_ROOT
 from moma_rt.runtime import session as session_module
 from moma_rt.runtime.session import DEFAULT_MODEL_NAME, ModelSession, default_model_path
-from tests.runtime_fixtures import DEFAULT_MODEL, default_model, run, tiny_model  # noqa: F401  (fixtures)
+from tests.runtime_fixtures import default_model, run, tiny_model  # noqa: F401  (fixtures)
 
 
 @pytest.fixture
