@@ -129,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     minutes = args.minutes or ([0.5, 1.0, 2.0] if args.quick else [1.0, 5.0, 10.0])
     target = args.target or str(data_dir().joinpath(*TARGET))
-    tmp = Path(tempfile.mkdtemp(prefix="bench_memory_"))
+    scratch = tempfile.TemporaryDirectory(prefix="bench_memory_")  # removed at exit, also on failure
+    tmp = Path(scratch.name)
     longest, used = long_clip(int(round(max(minutes) * 60 * FPS)))
     print(f"memory: Bandai clips concatenated ({used} clips, {longest.skeleton.num_joints} joints) -> "
           f"{Path(target).name}, optimizer off, model {args.model}")
@@ -141,7 +142,6 @@ def main(argv: list[str] | None = None) -> int:
         before = load()
         proc = subprocess.run([sys.executable, __file__, "--child", str(npz), target, args.model],
                               capture_output=True, text=True)
-        npz.unlink()
         if proc.returncode != 0:
             print(proc.stdout + proc.stderr, file=sys.stderr)
             return 1
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         r["minutes"], r["load"] = m, before
         rows.append(r)
         print(f"  {m:g} min: done in {r['seconds']:.1f} s ({before})")
-    tmp.rmdir()
+        npz.unlink()
 
     header = ("minutes", "frames", "input MB", "output MB", "baseline RSS MB", "peak RSS MB", "RSS growth MB",
               "traced peak MB", "traced / output")

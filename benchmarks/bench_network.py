@@ -142,12 +142,13 @@ def main(argv: list[str] | None = None) -> int:
     warnings.simplefilter("ignore")
     model_path = Path(args.model)
     ckpt = find_checkpoint(model_path, args.checkpoint)
+    scratch = tempfile.TemporaryDirectory(prefix="bench_network_")  # removed at exit
     if not model_path.is_file():
         if ckpt is None or not ckpt.is_file():
             print(f"model {model_path} not found (and no --checkpoint to export one from)", file=sys.stderr)
             return 2
         from moma_rt.export.onnx import export_onnx
-        model_path = Path(tempfile.mkdtemp(prefix="bench_network_")) / "model.onnx"
+        model_path = Path(scratch.name) / "model.onnx"
         print(f"model not found: exporting {ckpt} to {model_path}")
         export_onnx(ckpt, model_path, log=lambda *_: None)
     threads = args.threads or default_threads()
@@ -248,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("onnxruntime.transformers").setLevel(logging.ERROR)
         from onnxruntime.transformers import optimizer as tx
         before = op_counts(model_path)
-        tmp = Path(tempfile.mkdtemp(prefix="bench_network_tx_")) / "optimized.onnx"
+        tmp = Path(scratch.name) / "optimized.onnx"
         opt = tx.optimize_model(str(model_path), model_type="bert", num_heads=int(cfg.get("heads") or 0),
                                 hidden_size=int(cfg.get("d_model") or 0), opt_level=1)
         opt.save_model_to_file(str(tmp))

@@ -315,6 +315,13 @@ def test_blocks_do_not_change_the_result(tiny, monkeypatch):
     monkeypatch.setattr(network, "FINISH_BLOCK", 7)
     blocked = predict_slot_rotations(tiny.session, rot, src.present, tgt.static_token())
     np.testing.assert_array_equal(blocked, whole)
+    # A per-frame mask (masked reconstruction) that repeats the slot mask gives the same result.
+    per_frame = np.broadcast_to(src.present, rot.shape[:2]).copy()
+    np.testing.assert_array_equal(predict_slot_rotations(tiny.session, rot, per_frame, tgt.static_token()), whole)
+    per_frame[10:20, src.slots.index("hand_l")] = False  # and one that differs changes those frames only
+    masked = predict_slot_rotations(tiny.session, rot, per_frame, tgt.static_token())
+    changed = np.flatnonzero(np.abs(masked - whole).max(axis=(1, 2)) > 0)
+    assert changed.size and changed.min() >= 10 - tiny.session.window and changed.max() < 20 + tiny.session.window
     hips = np.zeros((rot.shape[0], 3))
     one = retargeter._to_motion_in_blocks(tgt, whole, hips, motion.fps, "x", block=10**9)
     many = retargeter._to_motion_in_blocks(tgt, whole, hips, motion.fps, "x", block=50)
