@@ -559,7 +559,8 @@ def test_write_onto_source_file(data, tmp_path, rel, clip):
     write_glb(c, m, out)
     _assert_loads_elsewhere(out)
     clips = list_gltf_clips(out)
-    assert clips == list_gltf_clips(path) + ["retargeted"]
+    # The new clip comes first (viewers play it); unnamed clips are named by their index, so they shift.
+    assert clips[0] == "retargeted" and len(clips) == len(list_gltf_clips(path)) + 1
     c2 = read_quietly(out)
     np.testing.assert_allclose(c2.vertices, c.vertices, atol=1e-9)
     m2 = read_gltf_motion(out, "retargeted", fps=m.fps)

@@ -1,7 +1,8 @@
 """Write a motion baked onto a character as one binary GLB.
 
 - A character read from a glTF/GLB (``character.source_path``) keeps its file: materials, textures, meshes
-  and other animations stay, and one animation is appended whose channels drive ``character.source_nodes``.
+  and other animations stay, and one animation is added first (viewers play the first) whose channels
+  drive ``character.source_nodes``.
   For every joint and frame the node-local TRS is the one whose world matrix is the motion's rigid world
   transform times the joint's constant remainder ``S`` (the inverse of the reader's extraction); the root
   also undoes the non-joint ancestors that the reader baked into it.
@@ -209,7 +210,8 @@ def _from_source(character: Character, motion: Motion, name: str) -> tuple[dict,
     while unique in taken:  # keep the file's clips readable by name: "walk" becomes "walk_2"
         unique, k = f"{name}_{k}", k + 1
     animation = _animation(blob, unique, motion.fps, list(nodes), translations, rotations, scales)
-    gltf["animations"] = list(doc.animations) + [animation]
+    # First, so viewers (which play animation 0) and readers (default clip) show the retargeted clip.
+    gltf["animations"] = [animation] + list(doc.animations)
     data = blob.bytes()
     if data:
         gltf["buffers"] = [{"byteLength": len(data)}]
