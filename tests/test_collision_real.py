@@ -161,6 +161,5 @@ def test_a_solve_that_makes_things_worse_is_undone(data):
     c = _character(path)
     m = _motion(path, "Dance").slice(0, 2)
     out, rep = optimize_collisions(m, c, model=_model(path), smooth_frames=0)
-    # (+1: a frame left as it was can still flip one touching pair, the output's rotations being
-    # renormalised to the last bit.)
-    assert np.all(rep.collisions_after <= rep.collisions_before + 1)
+    # Exactly: a frame left as it was keeps the input's rotations to the bit.
+    assert np.all(rep.collisions_after <= rep.collisions_before)

@@ -54,10 +54,11 @@ DEFAULT_REACH = 0.5
 COLD_START_ROUNDS = 3
 # A frame without collisions only relaxes toward the reference: a few iterations, finished over frames.
 RELAX_ITER = 5
-# A solve is undone when it leaves more than WORSE_FACTOR times the colliding pairs plus WORSE_MARGIN: a
-# safety net for solves that push into new contacts, not a tie-breaker.
+# A frame stops solving when a solve left more than WORSE_FACTOR times the pairs plus WORSE_MARGIN.
 WORSE_FACTOR = 1.5
 WORSE_MARGIN = 5
+# CollisionReport.kept: what an output frame is.
+KEPT_SOLVED, KEPT_UNSMOOTHED, KEPT_INPUT, KEPT_CHECKED = 0, 1, 2, 3
 DEFAULT_SMOOTH_FRAMES = 1.5
 DEFAULT_PAIR_TOLERANCE = 2
 _FTOL = 1e-6
@@ -79,8 +80,12 @@ class CollisionReport:
         iterations: L-BFGS-B iterations per frame, all solves together. (T,) int
         evaluations: objective evaluations per frame. (T,) int
         detections: detections run per frame. (T,) int
-        penalty_pairs: size of the penalty's pair set in the frame's first solve. (T,) int
+        penalty_pairs: colliding pairs the variables can separate at the frame's first detection. (T,) int
         load: ``os.getloadavg()`` at the start, as the timing context.
+        kept: what each output frame is: 0 the frame's result smoothed over time (unsmoothed when
+            smoothing is off), 1 the unsmoothed result (smoothing made it worse), 3 the best candidate a
+            detection checked during the frame (the last solve made it worse), 2 the input frame (every
+            correction had more penalised pairs, or none was needed). (T,) int
     """
 
     method: str
@@ -94,15 +99,20 @@ class CollisionReport:
     detections: np.ndarray
     penalty_pairs: np.ndarray
     load: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0))
+    kept: np.ndarray | None = None
 
     def summary(self) -> dict[str, float]:
-        """Means over frames."""
+        """Means over frames, and how many output frames fell back to the unsmoothed best or the input."""
+        kept = np.zeros(self.ms_per_frame.shape[0], dtype=np.int64) if self.kept is None else self.kept
         return dict(method=self.method, frames=int(self.ms_per_frame.shape[0]),
                     collisions_before=float(np.mean(self.collisions_before)),
                     collisions_after=float(np.mean(self.collisions_after)),
                     fie_before=float(np.mean(self.fie_before)), fie_after=float(np.mean(self.fie_after)),
                     ms_per_frame=float(np.mean(self.ms_per_frame)),
-                    iterations=float(np.mean(self.iterations)), detections=float(np.mean(self.detections)))
+                    iterations=float(np.mean(self.iterations)), detections=float(np.mean(self.detections)),
+                    frames_unsmoothed=int(np.sum(kept == KEPT_UNSMOOTHED)),
+                    frames_checked=int(np.sum(kept == KEPT_CHECKED)),
+                    frames_input=int(np.sum(kept == KEPT_INPUT)))
 
 
 class FaceObjective:
@@ -126,21 +136,26 @@ class FaceObjective:
         self.normaliser = float(model.num_faces)
         self.reach = None if reach is None else reach * sigma
 
-    def detect(self, vertices: np.ndarray) -> tuple[np.ndarray, int]:
-        """The penalty pairs at ``vertices`` (P, 2) and the number of colliding pairs."""
-        cand, hit = self.model.detect(vertices)
+    def detect(self, vertices: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """The penalty pairs at ``vertices`` (P, 2), the number of colliding pairs the variables can
+        separate, and the number of all penalised colliding pairs."""
+        return self.select(*self.model.detect(vertices), vertices)
+
+    def select(self, cand: np.ndarray, hit: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """:meth:`detect` from a detection already made (``CollisionModel.detect``'s candidates and hits)."""
+        total = int(np.count_nonzero(hit))
         fj = self.model.face_joint
         # Pairs that move rigidly together under the variables cannot be separated: leave them out.
         movable = self.separable[fj[cand[:, 0]], fj[cand[:, 1]]]
         cand, hit = cand[movable], hit[movable]
         count = int(np.count_nonzero(hit))
         if self.pair_set == "colliding" or count == 0:
-            return cand[hit], count
+            return cand[hit], count, total
         g = self.model.num_units
         part = self.model.face_unit
         key = part[cand[:, 0]] * g + part[cand[:, 1]]
         near = np.isin(key, np.unique(key[hit]))
-        return cand[near], count
+        return cand[near], count, total
 
     def plan(self, pairs: np.ndarray, vertices: np.ndarray | None = None) -> PenaltyPlan:
         return PenaltyPlan(self.model.faces, pairs, vertices, self.sigma, self.reach)
@@ -182,6 +197,7 @@ class FullSkin:
     """
 
     def __init__(self, character: Character, rest_rot: np.ndarray, rest_pos: np.ndarray, scale: float) -> None:
+        self.scale = scale
         self.weights_t = character.weight_matrix.T.tocsr()  # (J, V)
         self.rest_rot_t = np.swapaxes(quat.to_matrix(rest_rot), 1, 2)
         self.rest_pos = rest_pos * scale
@@ -189,7 +205,14 @@ class FullSkin:
 
     def __call__(self, pose: FramePose, state: dict) -> np.ndarray:
         """Posed vertices, (V, 3) (a transposed view of a component-major array)."""
-        rot, pos = pose.all_joints(state)
+        return self.posed(*pose.all_joints(state))
+
+    def world(self, world_rotations: np.ndarray, world_positions: np.ndarray) -> np.ndarray:
+        """Posed vertices of one frame's FK, (J, 4) quaternions and (J, 3) unscaled positions. -> (V, 3)"""
+        return self.posed(quat.to_matrix(world_rotations), world_positions * self.scale)
+
+    def posed(self, rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """Posed vertices from world rotation matrices (J, 3, 3) and scaled positions (J, 3). -> (V, 3)"""
         m = rot @ self.rest_rot_t                           # W_j R_rest_j^T
         t = pos - np.einsum("jik,jk->ji", m, self.rest_pos)
         coeff = np.concatenate([m.reshape(-1, 9), t], axis=1)  # (J, 12)
@@ -317,7 +340,6 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
     height = model.height
     scale = 1.0 / height
     rest_rot, rest_pos = skel.rest_pose
-    nj = skel.num_joints
     nv = variable.shape[0]
     tr = motion.local_translations()
     base_rot, base_pos = motion.fk()
@@ -331,12 +353,33 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
     evals = np.zeros(nt, dtype=np.int64)
     dets = np.zeros(nt, dtype=np.int64)
     first_pairs = np.zeros(nt, dtype=np.int64)
-    delta = np.zeros((nv, 3))
     if nv == 0:
         # Nothing may move: the motion comes back as it is, with its collisions measured.
         redetect = 0
-    deltas = np.zeros((motion.num_frames, nv, 3))
     full_skin = FullSkin(character, rest_rot, rest_pos, scale)
+    # Whole-frame counts of penalised pairs of the input, computed the way frame_collisions computes them
+    # (so the guard below compares like with like).
+    input_count = np.full(nt, -1, dtype=np.int64)   # -1: not counted in full yet
+    input_fie = np.full(nt, np.nan)
+    input_lower = np.zeros(nt, dtype=np.int64)      # pairs the input has at least
+
+    def input_has_at_least(t: int, k: int) -> bool:
+        """Whether input frame ``t`` has ``k`` or more penalised pairs (searching only as far as needed)."""
+        if input_count[t] >= 0:
+            return bool(input_count[t] >= k)
+        if input_lower[t] >= k:
+            return True
+        n, full = model.count_at_least(full_skin.world(base_rot[t], base_pos[t]), k)
+        dets[t] += 1
+        if full:
+            input_count[t] = n
+        input_lower[t] = max(input_lower[t], n)
+        return n >= k
+
+    primary = np.zeros((nt, nv, 3))       # the frame's result: its last solve, or its best checked candidate
+    best = np.zeros((nt, nv, 3))          # the best checked candidate (the input is one)
+    best_count = np.zeros(nt, dtype=np.int64)
+    delta = np.zeros((nv, 3))
     prev_correction = prev_prev_correction = None
     carried = None
     for t in range(nt):
@@ -356,77 +399,178 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
         # The first frame starts cold, from no correction: it gets more rounds, so the clip does not open
         # with a ramp of corrections over its first frames (a jerk the jitter metric sees).
         rounds = redetect * COLD_START_ROUNDS if t == 0 else redetect
-        best_count, best_delta = None, delta
-        solved = penalised = False
+        checked: list[tuple[int, np.ndarray]] = []   # (penalised pairs, increments) a detection checked
+        fun = None                                    # the objective of the latest solve
+        result = None                                 # a relaxation's increments (checked by the final pass)
+        solved = False
+        last_total = 0
         for r in range(rounds + 1):
-            state = pose.forward(delta)
-            x = full_skin(pose, state)
-            found, count = objective.detect(x)
+            if np.any(delta):
+                x = full_skin(pose, pose.forward(delta))
+                found, count, total = objective.detect(x)
+            else:
+                # The input itself, skinned the way frame_collisions skins it: its count is the guard's.
+                x = full_skin.world(base_rot[t], base_pos[t])
+                cand, hit = model.detect(x)
+                input_count[t], input_fie[t] = _hit_counts(model, cand, hit)
+                found, count, total = objective.select(cand, hit, x)
             dets[t] += 1
             if r == 0:
                 first_pairs[t] = count
-            if penalised and count > WORSE_FACTOR * best_count + WORSE_MARGIN:
-                # The last solve traded its pairs for clearly more elsewhere: undo it and stop. (A solve
-                # without pairs only relaxes toward the reference; what it uncovers is solved next.)
-                delta = best_delta
+            checked.append((total, delta))
+            if r == rounds:
                 break
-            if best_count is None or count <= best_count or not penalised:
-                best_count, best_delta = count, delta
-            if r == rounds or (count == 0 and (solved or not np.any(delta))):
-                break
-            if solved and count <= pair_tolerance:
+            if solved and total > WORSE_FACTOR * last_total + WORSE_MARGIN:
+                # The solve slid out of its pair set into clearly more pairs elsewhere (towards a reference
+                # deep in collision, typically). Those pairs now join the set, and the next solve starts
+                # again from the best checked candidate. (A solve that is only a little worse often leads
+                # on from where it is: robot.glb's first frame went 109, 36, 39, then 0.)
+                pairs = _union(pairs, found)
+                k = min(range(len(checked)), key=lambda i: checked[i][0])
+                delta = checked[k][1]
+                x = full_skin(pose, pose.forward(delta))
+                found, count, total = np.zeros((0, 2), dtype=np.int64), checked[k][0], checked[k][0]
+                if count == 0:
+                    break
+            if count == 0:
+                if solved or not np.any(delta):
+                    break
+                plan = verts = None   # no pairs: only relax toward the reference
+            elif solved and count <= pair_tolerance:
                 # A few stubborn pairs are not worth another solve (the next frame, warm started from
                 # here, sees them again).
                 break
-            pairs = _union(pairs, found)
-            plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale, x)
-            fun = _make_objective(pose, joints, verts, plan, objective, tgt, temporal, lam, temporal_weight)
-            # Solve on the objective divided by its starting value, so the tolerances are relative.
-            f0 = fun(delta.ravel())[0]
-            k = 1.0 / f0 if f0 > 0 else 1.0
-
-            def scaled(x, fun=fun, k=k):
-                f, g = fun(x)
-                return f * k, g * k
-
-            # A trust region: the pair set describes the contacts near the pose it was detected at.
-            d0 = delta.ravel()
-            lo = np.maximum(d0 - step_bound, -max_angle)
-            hi = np.minimum(d0 + step_bound, max_angle)
-            res = minimize(scaled, d0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-                           options=dict(maxiter=max_iter if plan is not None else RELAX_ITER, maxcor=10,
-                                        ftol=_FTOL, gtol=_GTOL))
-            delta = res.x.reshape(nv, 3)
-            solved = True
-            penalised = plan is not None
+            else:
+                pairs = _union(pairs, found)
+                plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale, x)
+            delta, res = _solve(pose, joints, verts, plan, objective, tgt, temporal, lam, temporal_weight,
+                                delta, step_bound, max_angle, max_iter)
+            fun = res.fun_object
             iters[t] += int(res.nit)
             evals[t] += int(res.nfev)
-            if not penalised:
-                # Only relaxed toward the reference: the next frame's detection sees what that uncovered.
+            solved = True
+            last_total = total
+            if plan is None or r == rounds - 1:
+                # A relaxation toward the reference, or the frame's last solve: the final pass checks the
+                # whole frame (and falls back to the best checked candidate), which saves a detection here.
+                result = delta
                 break
+        best_count[t], best[t] = _best_candidate(checked, fun)
+        if 0 < checked[0][0] <= best_count[t] and np.any(best[t]):
+            # No solve improved on the warm start: the input competes, so that the next frame is not warm
+            # started from a pose worse than the input. (The final pass guards every frame against its
+            # input anyway.)
+            zero = np.zeros((nv, 3))
+            if not input_has_at_least(t, best_count[t]) or (
+                    input_count[t] == best_count[t] and fun is not None
+                    and fun(zero.ravel())[0] < fun(best[t].ravel())[0]):
+                best_count[t], best[t], result = input_count[t], zero, None
+        primary[t] = best[t] if result is None else result
         carried = pairs if pairs is not None else None
-        deltas[t] = delta
-        out_rot[t] = pose.rotations_with(delta)
-        state = pose.forward(delta)
-        p, _ = joints.positions(state)
+        delta = primary[t]
+        p, _ = joints.positions(pose.forward(delta))
         prev_prev_correction = prev_correction
         prev_correction = p - tgt
         ms[t] = (time.perf_counter() - start) * 1e3
-    if smooth_frames > 0 and nt > 1:
+
+    # The final pass: smoothing over time, then the guard on whole frames. Each frame takes the first of
+    # these that has no more penalised pairs than its best checked candidate: the smoothed result, the
+    # result, the best checked candidate (against the input's count), the input.
+    start = time.perf_counter()
+    levels = []
+    if smooth_frames > 0 and nt > 1 and nv > 0 and np.any(primary):
         # Per-frame solves pick slightly different corrections frame to frame; a short Gaussian over time
         # removes that jitter (measured: jerk ratio 9.1 -> 1.8 on a deep-contact clip, FIE not worse).
-        start = time.perf_counter()
-        smooth = gaussian_filter1d(deltas, smooth_frames, axis=0, mode="nearest")
-        out_rot[:, variable] = quat.mul(motion.rotations[:, variable], quat.from_rotvec(smooth))
-        ms += (time.perf_counter() - start) * 1e3 / nt
-    result = replace(motion, rotations=out_rot)
-    before = after = np.zeros(nt, dtype=np.int64)
-    fie_b = fie_a = np.zeros(nt)
+        levels.append((KEPT_SOLVED, gaussian_filter1d(primary, smooth_frames, axis=0, mode="nearest")))
+        levels.append((KEPT_UNSMOOTHED, primary))
+    else:
+        levels.append((KEPT_SOLVED, primary))
+    levels.append((KEPT_CHECKED, best))
+    kept = np.full(nt, KEPT_INPUT, dtype=np.int64)
+    after = np.zeros(nt, dtype=np.int64)
+    fie_a = np.zeros(nt)
+    out_rot = motion.rotations.copy()
+    pending = np.arange(nt)
+    previous = None
+    for code, increments in levels:
+        # Frames whose increments are those of the level before failed with them already.
+        if previous is not None:
+            pending = pending[np.any(increments[pending] != previous[pending], axis=(1, 2))]
+        previous = increments
+        moved = pending[np.any(increments[pending] != 0, axis=(1, 2))]
+        if moved.size == 0:
+            continue
+        trial = motion.rotations.copy()
+        trial[np.ix_(moved, variable)] = quat.mul(motion.rotations[np.ix_(moved, variable)],
+                                                 quat.from_rotvec(increments[moved]))
+        counts, fies = _frame_counts(model, full_skin, *motion.skeleton.fk(trial, motion.root_positions, tr), moved)
+        dets[moved] += 1
+        # Not more than the frame's best checked candidate (except that candidate itself), and never more
+        # than the input.
+        ok = counts <= best_count[moved] if code != KEPT_CHECKED else np.ones(moved.size, dtype=bool)
+        for k in np.flatnonzero(ok & (counts > 0)).tolist():
+            ok[k] = input_has_at_least(int(moved[k]), int(counts[k]))
+        win = moved[ok]
+        out_rot[win] = trial[win]
+        after[win], fie_a[win], kept[win] = counts[ok], fies[ok], code
+        pending = np.setdiff1d(pending, win)
+    # Frames that come back as they were given (no correction, or every correction was worse) keep the
+    # input's rotations to the bit, and its counts.
+    ms += (time.perf_counter() - start) * 1e3 / nt
+    result_motion = replace(motion, rotations=out_rot)
+    # Motion normalises its quaternions, which is not idempotent in floating point: the frames given back
+    # unchanged must be the input's to the bit, and every frame exactly what the report counted.
+    object.__setattr__(result_motion, "rotations", out_rot)
     if measure:
-        before, fie_b = frame_collisions(model, character, motion)
-        after, fie_a = frame_collisions(model, character, result)
-    report = CollisionReport(method, before, after, fie_b, fie_a, ms, iters, evals, dets, first_pairs, load)
-    return result, report
+        # The report's input counts where the optimisation did not need them (not timed).
+        rest = np.flatnonzero((input_count < 0) | np.isnan(input_fie))
+        if rest.size:
+            input_count[rest], input_fie[rest] = frame_collisions(model, character, motion, frames=rest,
+                                                                  skin=full_skin)
+        keep_input = kept == KEPT_INPUT
+        after[keep_input], fie_a[keep_input] = input_count[keep_input], input_fie[keep_input]
+        before, fie_b = input_count, input_fie
+    else:
+        before, fie_b = np.zeros(nt, dtype=np.int64), np.zeros(nt)
+        after, fie_a = np.zeros(nt, dtype=np.int64), np.zeros(nt)
+    report = CollisionReport(method, before, after, fie_b, fie_a, ms, iters, evals, dets, first_pairs, load,
+                             kept)
+    return result_motion, report
+
+
+def _solve(pose: FramePose, joints, verts, plan, objective, target: np.ndarray, temporal, lam: float,
+           temporal_weight: float, delta: np.ndarray, step_bound: float, max_angle: float, max_iter: int):
+    """One L-BFGS-B solve of a frame from ``delta`` with a fixed pair set (``plan`` None: relax only).
+
+    Returns the new increments (n, 3) and scipy's result, with ``fun_object`` the unscaled objective."""
+    fun = _make_objective(pose, joints, verts, plan, objective, target, temporal, lam, temporal_weight)
+    # Solve on the objective divided by its starting value, so the tolerances are relative.
+    f0 = fun(delta.ravel())[0]
+    k = 1.0 / f0 if f0 > 0 else 1.0
+
+    def scaled(x):
+        f, g = fun(x)
+        return f * k, g * k
+
+    # A trust region: the pair set describes the contacts near the pose it was detected at.
+    d0 = delta.ravel()
+    lo = np.maximum(d0 - step_bound, -max_angle)
+    hi = np.minimum(d0 + step_bound, max_angle)
+    res = minimize(scaled, d0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
+                   options=dict(maxiter=max_iter if plan is not None else RELAX_ITER, maxcor=10,
+                                ftol=_FTOL, gtol=_GTOL))
+    res.fun_object = fun
+    return res.x.reshape(delta.shape), res
+
+
+def _best_candidate(candidates: list[tuple[int, np.ndarray]], fun) -> tuple[int, np.ndarray]:
+    """Fewest penalised pairs; among those, the lowest objective of the frame's latest solve."""
+    fewest = min(c for c, _ in candidates)
+    tied = [d for c, d in candidates if c == fewest]
+    if len(tied) == 1 or fun is None:
+        return fewest, tied[-1]
+    values = [fun(d.ravel())[0] for d in tied]
+    return fewest, tied[int(np.argmin(values))]
 
 
 def _penalty_points(character: Character, pose: FramePose, objective, pairs: np.ndarray,
@@ -475,7 +619,7 @@ def frame_objective(motion: Motion, character: Character, frame: int, *, method:
                      variable, scale, base_world=(base_rot[frame], base_pos[frame]))
     joints = pose.joint_points()
     state = pose.forward(np.zeros((variable.shape[0], 3)))
-    pairs, _ = objective.detect(skin_full(character, pose, state, rest_rot, rest_pos, scale))
+    pairs = objective.detect(skin_full(character, pose, state, rest_rot, rest_pos, scale))[0]
     plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale)
     target = base_pos[frame] * scale
     fun = _make_objective(pose, joints, verts, plan, objective, target, temporal, lam, temporal_weight)
@@ -509,16 +653,40 @@ def _make_objective(pose: FramePose, joints, verts, plan, objective, target: np.
     return fun
 
 
-def frame_collisions(model: CollisionModel, character: Character, motion: Motion) -> tuple[np.ndarray, np.ndarray]:
-    """Penalised colliding pairs and FIE (percent) per frame of a motion on the full mesh. -> (T,), (T,)"""
-    wr, wp = motion.fk()
-    counts = np.zeros(motion.num_frames, dtype=np.int64)
-    fie = np.zeros(motion.num_frames)
-    # Skin a few frames at a time: memory stays flat in clip length.
-    for s in range(0, motion.num_frames, 16):
-        x = character.skin(wr[s:s + 16], wp[s:s + 16])
-        for k in range(x.shape[0]):
-            pairs = model.colliding_pairs(x[k])
-            counts[s + k] = pairs.shape[0]
-            fie[s + k] = 100.0 * float(model.faces_in_pairs(pairs).mean())
+def frame_collisions(model: CollisionModel, character: Character, motion: Motion, frames=None,
+                     skin: "FullSkin | None" = None) -> tuple[np.ndarray, np.ndarray]:
+    """Penalised colliding pairs and FIE (percent) per frame of a motion on the full mesh. -> (T,), (T,)
+
+    Every frame is skinned on its own from the motion's FK, so a frame's count depends on that frame's
+    pose alone (the optimizer's guard compares input and output frames with it).
+
+    Args:
+        frames: frame indices to measure, (N,); default all. The results then have shape (N,).
+        skin: a :class:`FullSkin` of the character to reuse.
+    """
+    if skin is None:
+        rest_rot, rest_pos = character.skeleton.rest_pose
+        skin = FullSkin(character, rest_rot, rest_pos, 1.0 / model.height)
+    frames = np.arange(motion.num_frames) if frames is None else np.asarray(frames, dtype=np.int64).reshape(-1)
+    return _frame_counts(model, skin, *motion.fk(), frames)
+
+
+def _frame_counts(model: CollisionModel, skin: "FullSkin", world_rotations: np.ndarray,
+                  world_positions: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`frame_collisions` from the motion's FK, (T, J, 4) and (T, J, 3), for ``frames`` (N,)."""
+    counts = np.zeros(frames.shape[0], dtype=np.int64)
+    fie = np.zeros(frames.shape[0])
+    for k, t in enumerate(frames.tolist()):
+        counts[k], fie[k] = _count_frame(model, skin, world_rotations[t], world_positions[t])
     return counts, fie
+
+
+def _count_frame(model: CollisionModel, skin: FullSkin, world_rotations: np.ndarray,
+                 world_positions: np.ndarray) -> tuple[int, float]:
+    """Penalised colliding pairs and FIE (percent) of one frame given its FK. (J, 4), (J, 3)"""
+    return _hit_counts(model, *model.detect(skin.world(world_rotations, world_positions)))
+
+
+def _hit_counts(model: CollisionModel, cand: np.ndarray, hit: np.ndarray) -> tuple[int, float]:
+    """Penalised colliding pairs and FIE (percent) of a detection's candidates and hits."""
+    return int(np.count_nonzero(hit)), 100.0 * float(model.faces_in_pairs(cand[hit]).mean())

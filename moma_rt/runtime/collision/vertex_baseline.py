@@ -90,15 +90,20 @@ class VertexObjective:
         self.separable = separable_joint_pairs(model.character.skeleton, variable)
         self.normaliser = float(model.character.num_vertices)
 
-    def detect(self, vertices: np.ndarray) -> tuple[np.ndarray, int]:
-        """(vertex, nearest face of another part) assignments (P, 2), and the colliding face pairs."""
-        cand, hit = self.model.detect(vertices)
+    def detect(self, vertices: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """(vertex, nearest face of another part) assignments (P, 2), the colliding face pairs the variables
+        can separate, and all penalised colliding face pairs."""
+        return self.select(*self.model.detect(vertices), vertices)
+
+    def select(self, cand: np.ndarray, hit: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """:meth:`detect` from a detection already made (``CollisionModel.detect``'s candidates and hits)."""
+        total = int(np.count_nonzero(hit))
         fj = self.model.face_joint
         movable = self.separable[fj[cand[:, 0]], fj[cand[:, 1]]]
         cand, hit = cand[movable], hit[movable]
         count = int(np.count_nonzero(hit))
         if cand.shape[0] == 0:
-            return np.zeros((0, 2), dtype=np.int64), count
+            return np.zeros((0, 2), dtype=np.int64), count, total
         f = self.model.faces
         # Every corner of either face against the other face; each vertex keeps the nearest by centroid.
         v = np.concatenate([f[cand[:, 0]], f[cand[:, 1]]], axis=0).reshape(-1)
@@ -108,7 +113,7 @@ class VertexObjective:
         order = np.lexsort((np.einsum("ni,ni->n", d, d), v))
         v, other = v[order], other[order]
         first = np.concatenate([[True], v[1:] != v[:-1]])
-        return np.stack([v[first], other[first]], axis=-1), count
+        return np.stack([v[first], other[first]], axis=-1), count, total
 
     def plan(self, assignments: np.ndarray, vertices: np.ndarray | None = None) -> VertexPlan:
         return VertexPlan(self.model.faces, assignments)
