@@ -2,7 +2,8 @@
 
 Both rigs are aligned to the canonical T-pose (``moma_rt.canonical``); each slot's world rotation relative to
 that canonical rest is copied from source to target; slots the source lacks hold their canonical rest
-relative to their parent; the hips trajectory is scaled by the ratio of leg lengths.
+relative to their parent; the hips trajectory is scaled by the ratio of leg lengths, and a skinned target
+is then moved up or down so its mesh stands on the floor.
 """
 
 from __future__ import annotations
@@ -31,6 +32,35 @@ def ground_offset(world_positions: np.ndarray, height: float) -> float:
     return float(lowest) if abs(lowest) > 0.05 * height else 0.0
 
 
+MAX_FLOOR_SHIFT = 0.15  # of the target's height: planting corrects ankle heights, it does not relocate
+
+
+def floor_shift(motion: Motion, character: Character, height: float, frames: int = 48) -> float:
+    """Vertical shift that puts a skinned target's mesh on the floor (y = 0).
+
+    Scaling the root by leg length ignores how high each rig's ankle sits above its soles, so a mesh can
+    end up a few percent of its height in or above the floor. The shift makes the 5th percentile, over a
+    sample of frames, of the mesh's lowest point zero. 0 for skeleton-only targets, for shifts larger than
+    ``MAX_FLOOR_SHIFT`` of the height (a clip that never touches the floor), and for empty clips.
+    """
+    if not character.has_mesh or motion.num_frames == 0:
+        return 0.0
+    idx = np.unique(np.linspace(0, motion.num_frames - 1, min(frames, motion.num_frames)).astype(np.int64))
+    tr = motion.local_translations()
+    wr, wp = motion.skeleton.fk(motion.rotations[idx], motion.root_positions[idx], None if tr is None else tr[idx])
+    lowest = character.skin(wr, wp)[:, :, 1].min(axis=1)
+    shift = -float(np.percentile(lowest, 5))
+    return shift if abs(shift) <= MAX_FLOOR_SHIFT * height else 0.0
+
+
+def shifted(motion: Motion, dy: float) -> Motion:
+    """The clip moved up by ``dy``."""
+    if dy == 0.0:
+        return motion
+    from dataclasses import replace
+    return replace(motion, root_positions=motion.root_positions + np.array([0.0, dy, 0.0]))
+
+
 def same_rig(a: Skeleton, b: Skeleton) -> bool:
     """Same joint names, hierarchy and rest offsets (to float precision)."""
     return (a.names == b.names and np.array_equal(a.parents, b.parents)
@@ -39,7 +69,8 @@ def same_rig(a: Skeleton, b: Skeleton) -> bool:
 
 def retarget_copy(motion: Motion, target: Character | Skeleton | str | Path, *,
                   source_mapping: SlotMapping | None = None, target_mapping: SlotMapping | None = None,
-                  source_rig: CanonicalRig | None = None, target_rig: CanonicalRig | None = None) -> Motion:
+                  source_rig: CanonicalRig | None = None, target_rig: CanonicalRig | None = None,
+                  plant: bool = True) -> Motion:
     """Retarget ``motion`` onto ``target`` by copying canonical per-slot rotations.
 
     Args:
@@ -47,6 +78,7 @@ def retarget_copy(motion: Motion, target: Character | Skeleton | str | Path, *,
         target: a Character, a Skeleton, or a path to one (glTF/GLB/BVH).
         source_mapping, target_mapping: slot mappings (found by name and structure when None).
         source_rig, target_rig: prepared canonical rigs, to skip their construction.
+        plant: put a skinned target's mesh on the floor (:func:`floor_shift`).
 
     Returns:
         The clip on the target skeleton, at the source frame rate. Joints without a slot follow their
@@ -70,4 +102,7 @@ def retarget_copy(motion: Motion, target: Character | Skeleton | str | Path, *,
     if same:
         base = motion
         hips = hips + np.array([0.0, ground, 0.0])
-    return tgt.to_motion(rotations, hips, motion.fps, motion.name, base)
+    out = tgt.to_motion(rotations, hips, motion.fps, motion.name, base)
+    if plant and not same and isinstance(target, Character):
+        out = shifted(out, floor_shift(out, target, tgt.height))
+    return out

@@ -99,7 +99,14 @@ def test_real_pair(tiny, pair, method):
     swr, swp = motion.fk()
     hs = swp[:, src_rig.mapping.joint_for("hips")] - [0.0, ground_offset(swp, src_rig.height), 0.0]
     ht = wp[:, tgt_rig.mapping.joint_for("hips")]
-    np.testing.assert_allclose(ht, scale * hs, atol=1e-6 * h)
+    # Then the mesh is stood on the floor: one constant vertical shift.
+    shift = result.report["floor_shift"]
+    assert abs(shift) <= 0.15 * h
+    np.testing.assert_allclose(ht, scale * hs + [0.0, shift, 0.0], atol=1e-6 * h)
+    if target.has_mesh:
+        idx = np.linspace(0, out.num_frames - 1, 24).astype(int)
+        low = target.skin(wr[idx], wp[idx])[:, :, 1].min(axis=1)
+        assert abs(np.percentile(low, 5)) < 0.01 * h, "the mesh does not stand on the floor"
 
     rep = result.report
     assert rep["method"] == method and rep["frames"] == motion.num_frames and rep["optimizer"] is None

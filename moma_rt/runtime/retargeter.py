@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..baseline import ground_offset, retarget_copy, same_rig, scale_root_motion
+from ..baseline import floor_shift, ground_offset, retarget_copy, same_rig, scale_root_motion, shifted
 from ..canonical import CanonicalRig, canonical_rig
 from ..character import Character
 from ..errors import MappingError, ModelError, MomaError
@@ -90,7 +90,7 @@ class Retargeter:
         batch_size: windows per onnxruntime call.
     """
 
-    def __init__(self, model: str | Path | None = None, threads: int | None = None, batch_size: int = 16):
+    def __init__(self, model: str | Path | None = None, threads: int | None = None, batch_size: int = 8):
         self._model_path = model
         self.threads = threads
         self.batch_size = batch_size
@@ -145,11 +145,14 @@ class Retargeter:
 
         t2 = time.perf_counter()
         if method == "copy":
-            out = retarget_copy(motion, character, source_rig=src_rig, target_rig=tgt_rig)
+            out = retarget_copy(motion, character, source_rig=src_rig, target_rig=tgt_rig, plant=False)
             times["network"] = 0.0
         else:
             out, net_times, keep = self._network(motion, src_rig, tgt_rig, keep_observed)
             times.update(net_times)
+        # Leg-length scaling ignores ankle heights: stand the mesh on the floor (not for a clip on its own rig).
+        shift = 0.0 if same_rig(motion.skeleton, character.skeleton) else floor_shift(out, character, tgt_rig.height)
+        out = shifted(out, shift)
         times["retarget"] = time.perf_counter() - t2
 
         report: dict = {
@@ -157,6 +160,7 @@ class Retargeter:
             "target": character.name,
             "source_mapping": _mapping_report(src_rig), "target_mapping": _mapping_report(tgt_rig),
             "source_rest": src_rig.reference_source, "leg_scale": tgt_rig.leg_length / src_rig.leg_length,
+            "floor_shift": shift,
         }
         if method == "moma":
             report["model"] = str(self.session.path)

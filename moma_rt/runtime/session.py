@@ -68,6 +68,9 @@ class ModelSession:
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3
+        # No spin-waiting between ops: on a shared or farm machine, spinning threads steal the cores other
+        # workers need (measured 1.3-1.6x faster with it off under load).
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=[PROVIDER])
         except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
