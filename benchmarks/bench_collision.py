@@ -1,21 +1,24 @@
 """Benchmark of the shape-aware stage in the form of the paper's Table 5, and its lambda sweep (Fig. 9).
 
-Real clips are retargeted by copy rotation (``moma_rt.baseline.retarget_copy``, when it is there; else each
-character's own clips) onto Xbot, Ybot, Soldier, robot.glb and CesiumMan, then repaired by the face-based
-and the vertex-based optimizer. Per case and method it reports:
+Real clips are retargeted by copy rotation (``moma_rt.Retargeter().retarget(..., method="copy",
+optimize=False)``) onto Xbot, Ybot, Soldier, robot.glb, CesiumMan, girl.glb and the Wizard, then repaired by
+the face-based and the vertex-based optimizer with the collision model, parts and variable joints the
+Retargeter uses (``Retargeter.collision_model``: slot-group parts, contacts of the bind pose and of the
+canonical T-pose filtered). Per case and method it reports:
 
 - FIE before and after (percent of faces in penalised collisions, full mesh, mean over frames);
-- MSE of the output against the input (height-normalised, root-aligned), and, with copy-retargeted input,
-  the MSE against the source clip on the joints both skeletons map to the same slot, before and after,
-  with its relative change (the paper's "MSE to the ground truth rises" measure);
+- MSE of the output against the input (height-normalised, root-aligned), and the MSE against the source
+  clip on the joints both skeletons map to the same slot, before and after, with its relative change (the
+  paper's "MSE to the ground truth rises" measure);
 - jitter (mean joint jerk of the output over the input's);
-- milliseconds per frame of the optimisation (detections and solves; not the before/after measurements)
-  and collisions per frame.
+- milliseconds per frame of the optimisation (detections, solves and the guard's final pass), the wall
+  time of the whole call per frame (with the report's untimed counting), and collisions per frame;
+- frames the guard handed back unsmoothed, as the best checked candidate, or as the input.
 
 Usage::
 
     python3 benchmarks/bench_collision.py                # full: all cases, 60 frames each, sweep, plots
-    python3 benchmarks/bench_collision.py --quick        # two cases, 12 frames, a 2-point sweep
+    python3 benchmarks/bench_collision.py --quick        # five cases, 12 frames, a 4-point sweep
     python3 benchmarks/bench_collision.py --out docs     # also write the markdown table and PNGs there
 
 Timings depend on what else runs on the machine: the load average is printed with every row.
@@ -37,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import moma_rt  # noqa: E402
 from moma_rt.paths import data_dir  # noqa: E402
+from moma_rt.runtime import retargeter as rtg  # noqa: E402
 from moma_rt.runtime.collision import CollisionModel, optimize_collisions  # noqa: E402
 from moma_rt.runtime.collision.parts import hand_groups  # noqa: E402
 from moma_rt.runtime.metrics import jitter, mse  # noqa: E402
@@ -47,7 +51,11 @@ CHARACTERS = {
     "Soldier": "characters/mixamo/Soldier.glb",
     "robot": "characters/quaternius/robot.glb",
     "CesiumMan": "characters/khronos/CesiumMan.gltf",
+    "girl": "characters/misc/girl.glb",
+    "Wizard": "characters/quaternius/Wizard.glb",
 }
+# Motion files used as sources (no character).
+MOTIONS = {"Bandai": "motions/bandai-1/data/dataset-1_walk_normal_001.bvh"}
 
 # (target, source character, source clip): clips with arm-body contact (talk, walk, run, dance).
 CASES = [
@@ -58,9 +66,12 @@ CASES = [
     ("Soldier", "Ybot", "talk"),
     ("robot", "Xbot", "walk"),
     ("CesiumMan", "Ybot", "talk"),
+    ("girl", "girl", "RunTrack"),
+    ("girl", "Bandai", "walk_normal_001"),
+    ("Wizard", "Bandai", "walk_normal_001"),
 ]
-OWN_CLIPS = {"Xbot": "walk", "Ybot": "talk", "Soldier": "Walk", "robot": "Robot_Dance", "CesiumMan": None}
-QUICK_CASES = [("Xbot", "Ybot", "talk"), ("Soldier", "Ybot", "talk")]
+QUICK_CASES = [("Xbot", "Ybot", "talk"), ("Soldier", "Ybot", "talk"), ("girl", "girl", "RunTrack"),
+               ("girl", "Bandai", "walk_normal_001"), ("Wizard", "Bandai", "walk_normal_001")]
 SWEEP_CASE = ("Xbot", "Ybot", "talk")
 
 
@@ -71,22 +82,29 @@ def load(name: str, cache: dict):
 
 
 def make_input(target: str, source: str, clip: str, frames: int, cache: dict):
-    """The unoptimised input on ``target`` and the source clip it came from (None for own clips)."""
-    try:
-        from moma_rt.baseline import retarget_copy
-    except ImportError:
-        retarget_copy = None
-    if retarget_copy is not None and source != target:
+    """The unoptimised input on ``target`` (the Retargeter's copy rotation) and the source clip."""
+    if source in MOTIONS:
+        src = moma_rt.load_motion(data_dir() / MOTIONS[source])
+    else:
         src = moma_rt.load_motion(data_dir() / CHARACTERS[source], clip=clip)
-        n = min(frames, src.num_frames)
-        src = src.slice(0, n)
-        return retarget_copy(src, load(target, cache)).slice(0, n), src, f"copy {source} {clip}"
-    own = OWN_CLIPS[target]
-    m = moma_rt.load_motion(data_dir() / CHARACTERS[target], clip=own)
-    return m.slice(0, min(frames, m.num_frames)), None, f"own {m.name}"
+    src = src.slice(0, min(frames, src.num_frames))
+    out = rtg_instance(cache).retarget(src, load(target, cache), method="copy", optimize=False).motion
+    return out, src, f"copy {source} {clip}"
 
 
-def mse_to_source(motion, character, source, source_character) -> float | None:
+def rtg_instance(cache: dict):
+    if "_retargeter" not in cache:
+        cache["_retargeter"] = moma_rt.Retargeter()
+    return cache["_retargeter"]
+
+
+def product_model(character, cache: dict):
+    """The collision model and variable joints the Retargeter uses for ``character``."""
+    rig = rtg.canonical_rig(character.skeleton, None)
+    return rtg_instance(cache).collision_model(character, rig), rtg.variable_joints(rig)
+
+
+def mse_to_source(motion, character, source, source_height: float) -> float | None:
     """MSE against the source clip on joints mapped to the same slot (each side divided by its height)."""
     try:
         from moma_rt.slots import map_skeleton
@@ -105,7 +123,7 @@ def mse_to_source(motion, character, source, source_character) -> float | None:
     ps = source.fk()[1]
     pt = motion.fk()[1]
     n = min(ps.shape[0], pt.shape[0])
-    ps = (ps[:n] - ps[:n, :1]) / source_character.height()
+    ps = (ps[:n] - ps[:n, :1]) / source_height
     pt = (pt[:n] - pt[:n, :1]) / character.height()
     d = ps[:, a] - pt[:, b]
     return float(np.mean(np.sum(d * d, axis=-1)))
@@ -114,24 +132,28 @@ def mse_to_source(motion, character, source, source_character) -> float | None:
 def run_case(target, source, clip, frames, methods, cache, options):
     character = load(target, cache)
     motion, src, label = make_input(target, source, clip, frames, cache)
-    model = CollisionModel(character, joint_groups=hand_groups(character.skeleton))
-    src_char = load(source, cache) if src is not None else None
-    mse_src_in = mse_to_source(motion, character, src, src_char) if src is not None else None
+    model, variable = product_model(character, cache)
+    src_height = src.skeleton.height()
+    mse_src_in = mse_to_source(motion, character, src, src_height)
     rows = []
     for method in methods:
-        out, rep = optimize_collisions(motion, character, method=method, model=model, **options)
+        start = time.perf_counter()
+        out, rep = optimize_collisions(motion, character, method=method, model=model, variable_joints=variable,
+                                       **options)
+        wall = (time.perf_counter() - start) * 1e3 / motion.num_frames
         s = rep.summary()
-        mse_src_out = mse_to_source(out, character, src, src_char) if src is not None else None
+        mse_src_out = mse_to_source(out, character, src, src_height)
         row = dict(target=target, faces=character.num_faces, input=label, method=method, frames=motion.num_frames,
                    fie_before=s["fie_before"], fie_after=s["fie_after"],
                    fie_change=100.0 * (s["fie_after"] / s["fie_before"] - 1.0) if s["fie_before"] > 0 else 0.0,
                    mse_vs_input=mse(out, motion, character.height()),
                    mse_src_before=mse_src_in, mse_src_after=mse_src_out,
                    mse_src_change=(100.0 * (mse_src_out / mse_src_in - 1.0)
-                                   if mse_src_in and mse_src_out is not None else None),
+                                   if mse_src_in and mse_src_in > 1e-12 and mse_src_out is not None else None),
                    jitter=jitter(out, motion) if motion.num_frames >= 4 else float("nan"),
                    ms_per_frame=s["ms_per_frame"], ms_median=float(np.median(rep.ms_per_frame)),
                    ms_steady=float(np.mean(rep.ms_per_frame[1:])) if motion.num_frames > 1 else s["ms_per_frame"],
+                   wall_ms=wall, kept=f"{s['frames_unsmoothed']}/{s['frames_checked']}/{s['frames_input']}",
                    collisions_before=s["collisions_before"], collisions_after=s["collisions_after"],
                    iterations=s["iterations"], detections=s["detections"], load=os.getloadavg()[0],
                    per_frame=dict(ms=rep.ms_per_frame.tolist(), collisions=rep.collisions_before.tolist()))
@@ -142,8 +164,8 @@ def run_case(target, source, clip, frames, methods, cache, options):
 
 HEADER = ("| target (faces) | input | method | frames | coll./frame before -> after | FIE % before -> after "
           "(change) | MSE vs input | MSE vs source before -> after (change) | jitter | ms/frame: mean, median, "
-          "mean without the cold first frame | iters | det. | load |")
-RULE = "|" + "---|" * 13
+          "mean without the cold first frame | wall ms/frame | iters | det. | kept u/c/i | load |")
+RULE = "|" + "---|" * 15
 
 
 def format_row(r) -> str:
@@ -154,24 +176,24 @@ def format_row(r) -> str:
             f"{r['collisions_before']:.0f} -> {r['collisions_after']:.1f} | "
             f"{r['fie_before']:.3f} -> {r['fie_after']:.3f} ({r['fie_change']:+.0f}%) | {r['mse_vs_input']:.2e} | "
             f"{src} | {r['jitter']:.2f} | {r['ms_per_frame']:.1f}, {r['ms_median']:.1f}, {r['ms_steady']:.1f} | "
-            f"{r['iterations']:.1f} | "
-            f"{r['detections']:.2f} | {r['load']:.1f} |")
+            f"{r['wall_ms']:.1f} | {r['iterations']:.1f} | "
+            f"{r['detections']:.2f} | {r['kept']} | {r['load']:.1f} |")
 
 
 def lambda_sweep(lams, frames, cache, options):
     target, source, clip = SWEEP_CASE
     character = load(target, cache)
     motion, src, label = make_input(target, source, clip, frames, cache)
-    model = CollisionModel(character, joint_groups=hand_groups(character.skeleton))
-    src_char = load(source, cache) if src is not None else None
+    model, variable = product_model(character, cache)
     points = []
     for method in ("face", "vertex"):
         for lam in lams:
-            out, rep = optimize_collisions(motion, character, method=method, model=model, lam=lam, **options)
+            out, rep = optimize_collisions(motion, character, method=method, model=model, lam=lam,
+                                           variable_joints=variable, **options)
             s = rep.summary()
             p = dict(method=method, lam=lam, fie_before=s["fie_before"], fie_after=s["fie_after"],
                      mse_vs_input=mse(out, motion, character.height()),
-                     mse_src=mse_to_source(out, character, src, src_char) if src is not None else None,
+                     mse_src=mse_to_source(out, character, src, src.skeleton.height()),
                      ms_per_frame=s["ms_per_frame"])
             points.append(p)
             print(f"sweep {method} lam={lam:.2f}: FIE {p['fie_before']:.3f} -> {p['fie_after']:.3f}, "
@@ -295,7 +317,8 @@ def compare_detection(frames=(0, 10, 20), repeats: int = 5, cache=None) -> list[
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="two cases, 12 frames, a 2-point sweep")
+    ap.add_argument("--quick", action="store_true", help="five cases, 12 frames, a 4-point sweep")
+    ap.add_argument("--lams", default=None, help="comma-separated lambdas of the sweep")
     ap.add_argument("--frames", type=int, default=None, help="frames per case (default 60, quick 12)")
     ap.add_argument("--out", type=Path, default=None, help="write collision_results.md/.json and PNGs here")
     ap.add_argument("--no-sweep", action="store_true")
@@ -332,7 +355,9 @@ def main(argv=None) -> int:
             rows.extend(extra)
     sweep = None
     if not args.no_sweep:
-        lams = (0.3, 0.9) if args.quick else (0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
+        lams = (0.3, 0.5, 0.7, 0.9) if args.quick else (0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
+        if args.lams:
+            lams = tuple(float(v) for v in args.lams.split(","))
         sweep = lambda_sweep(lams, frames, cache, options)
     print(f"total {time.perf_counter() - start:.1f} s; load average at end: {os.getloadavg()}")
     if args.out is not None:

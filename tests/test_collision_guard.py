@@ -12,6 +12,7 @@ import pytest
 import moma_rt
 from moma_rt.runtime import retargeter as rtg
 from moma_rt.runtime.collision import CollisionModel, frame_collisions, optimize_collisions
+from moma_rt.runtime.collision import optimizer
 from moma_rt.runtime.collision.optimizer import KEPT_INPUT, KEPT_SOLVED, KEPT_UNSMOOTHED
 
 pytestmark = pytest.mark.real_data
@@ -34,11 +35,15 @@ def _girl_case(path: str):
 
 
 @lru_cache(maxsize=None)
-def _girl_runs(path: str):
+def _girl_runs(path: str, blends: tuple = optimizer.SMOOTH_BLENDS):
     girl, _, copied, rig, unfiltered = _girl_case(path)
     options = dict(model=unfiltered, variable_joints=rtg.variable_joints(rig))
-    smoothed = optimize_collisions(copied, girl, **options)
-    unsmoothed = optimize_collisions(copied, girl, smooth_frames=0, **options)
+    default, optimizer.SMOOTH_BLENDS = optimizer.SMOOTH_BLENDS, blends
+    try:
+        smoothed = optimize_collisions(copied, girl, **options)
+        unsmoothed = optimize_collisions(copied, girl, smooth_frames=0, **options)
+    finally:
+        optimizer.SMOOTH_BLENDS = default
     return smoothed, unsmoothed
 
 
@@ -66,7 +71,9 @@ def test_no_frame_comes_back_with_more_pairs_than_it_was_given(data):
 
 
 def test_smoothing_that_brings_collisions_back_falls_back_to_the_unsmoothed_frame(data):
-    (out, rep), (plain, plain_rep) = _girl_runs(str(data / GIRL))
+    # Without the intermediate blends a frame whose smoothed version fails goes straight to its result.
+    (out, rep), (plain, plain_rep) = _girl_runs(str(data / GIRL), ())
+    assert np.all(rep.collisions_after <= rep.collisions_before)
     fell_back = rep.kept == KEPT_UNSMOOTHED
     assert np.any(fell_back)
     # The per-frame solves do not depend on the smoothing: a frame that fell back is the unsmoothed run's.

@@ -15,14 +15,22 @@ Per frame ``t`` (lengths divided by the character's height):
   smooth in time.
 
 Variables are rotation-vector increments on the variable joints, each component bounded by
-``max_angle``, warm-started from the previous frame's solution; one solve moves them at most
-``step_bound`` (a trust region). The penalty's pair set is detected at the current iterate and held fixed
-within one ``scipy.optimize.minimize(method="L-BFGS-B", jac=True)`` solve; detection and solve repeat up to
+``max_angle``, warm-started from the previous frame's result; one solve moves them at most ``step_bound``
+(a trust region). The penalty's pair set is detected at the current iterate and held fixed within one
+``scipy.optimize.minimize(method="L-BFGS-B", jac=True)`` solve; detection and solve repeat up to
 ``redetect`` times per frame (three times as many on the first, cold frame), each round's pairs joining
-the set; every solve is checked by the next detection, which undoes it when it left clearly more
-colliding pairs than before (then the frame stops), and the frame stops early once no more than ``pair_tolerance`` pairs
-are left. After the last frame the increments are smoothed over time
-with a short Gaussian (``smooth_frames``).
+the set. A solve that leaves clearly more pairs than it started with slid out of its pair set: its pairs
+join the set and the next solve starts again from the best candidate so far. A frame stops early once no
+more than ``pair_tolerance`` pairs are left; the frame's last solve is not detected in the loop (the final
+pass checks it).
+
+The guard: after the last frame the increments are smoothed over time with a short Gaussian
+(``smooth_frames``), and every frame is detected on the whole mesh. A frame keeps the first of these that
+has no more penalised colliding pairs than the best candidate a detection checked during the frame, and
+no more than the input frame: the smoothed result, a blend of the smoothed and the unsmoothed result,
+the unsmoothed result, that best candidate; else the input frame itself, to the bit. So no frame comes back with more penalised pairs than it was given
+(``CollisionReport.kept`` says which each frame is). The input is counted only as far as the guard needs
+(``CollisionModel.count_at_least``).
 """
 
 from __future__ import annotations
@@ -57,6 +65,8 @@ RELAX_ITER = 5
 # A frame stops solving when a solve left more than WORSE_FACTOR times the pairs plus WORSE_MARGIN.
 WORSE_FACTOR = 1.5
 WORSE_MARGIN = 5
+# A smoothed frame with more pairs than its own result tries this blend of the two before the result.
+SMOOTH_BLENDS = (0.5,)
 # CollisionReport.kept: what an output frame is.
 KEPT_SOLVED, KEPT_UNSMOOTHED, KEPT_INPUT, KEPT_CHECKED = 0, 1, 2, 3
 DEFAULT_SMOOTH_FRAMES = 1.5
@@ -83,9 +93,10 @@ class CollisionReport:
         penalty_pairs: colliding pairs the variables can separate at the frame's first detection. (T,) int
         load: ``os.getloadavg()`` at the start, as the timing context.
         kept: what each output frame is: 0 the frame's result smoothed over time (unsmoothed when
-            smoothing is off), 1 the unsmoothed result (smoothing made it worse), 3 the best candidate a
-            detection checked during the frame (the last solve made it worse), 2 the input frame (every
-            correction had more penalised pairs, or none was needed). (T,) int
+            smoothing is off), 1 less smoothed or unsmoothed (smoothing brought pairs back), 3 the best
+            candidate a detection checked during the frame (a relaxation toward the reference, checked only
+            here, brought pairs back), 2 the input frame (every correction had more penalised pairs, or none
+            was needed). (T,) int
     """
 
     method: str
@@ -257,8 +268,8 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
         joint_groups: part id per joint (J,); default each joint its own part.
         rest_pose: (world_rot (J, 4), world_pos (J, 3)) whose contacts are never penalised; default the
             skeleton's rest pose.
-        sigma: cone height of the field as a fraction of the height; default 0.05.
-        redetect: detections (and solves) per frame at most.
+        sigma: cone height of the field as a fraction of the height; default 0.01.
+        redetect: solves per frame at most (three times as many on the first frame).
         excluded_pairs: user pairs of joints whose parts are never penalised.
         temporal_weight: weight of the temporal term relative to the MSE term.
         max_iter: L-BFGS-B iterations per solve at most.
@@ -276,7 +287,8 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
         smooth_frames: standard deviation, in frames, of a Gaussian applied over time to the increments
             after the per-frame solves (0 turns it off).
         pair_tolerance: after the first solve of a frame, stop once this few colliding pairs are left.
-        measure: also detect on the input and output frames for the report (not timed).
+        measure: report the input's and the output's collisions per frame (what the guard did not count
+            already is counted untimed); False reports zeros for both.
 
     Returns:
         The optimised motion (same skeleton, frames, root and translations) and a :class:`CollisionReport`.
@@ -404,6 +416,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
         result = None                                 # a relaxation's increments (checked by the final pass)
         solved = False
         last_total = 0
+        relaxing = False
         for r in range(rounds + 1):
             if np.any(delta):
                 x = full_skin(pose, pose.forward(delta))
@@ -436,6 +449,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                 if solved or not np.any(delta):
                     break
                 plan = verts = None   # no pairs: only relax toward the reference
+                relaxing = True
             elif solved and count <= pair_tolerance:
                 # A few stubborn pairs are not worth another solve (the next frame, warm started from
                 # here, sees them again).
@@ -444,15 +458,15 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                 pairs = _union(pairs, found)
                 plan, verts = _penalty_points(character, pose, objective, pairs, rest_rot, rest_pos, scale, x)
             delta, res = _solve(pose, joints, verts, plan, objective, tgt, temporal, lam, temporal_weight,
-                                delta, step_bound, max_angle, max_iter)
+                                delta, step_bound, max_angle, RELAX_ITER if relaxing else max_iter)
             fun = res.fun_object
             iters[t] += int(res.nit)
             evals[t] += int(res.nfev)
             solved = True
             last_total = total
-            if plan is None or r == rounds - 1:
-                # A relaxation toward the reference, or the frame's last solve: the final pass checks the
-                # whole frame (and falls back to the best checked candidate), which saves a detection here.
+            if relaxing:
+                # Only relaxed toward the reference: the final pass checks the whole frame (and falls back to
+                # the best checked candidate).
                 result = delta
                 break
         best_count[t], best[t] = _best_candidate(checked, fun)
@@ -466,7 +480,7 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
                     and fun(zero.ravel())[0] < fun(best[t].ravel())[0]):
                 best_count[t], best[t], result = input_count[t], zero, None
         primary[t] = best[t] if result is None else result
-        carried = pairs if pairs is not None else None
+        carried = pairs
         delta = primary[t]
         p, _ = joints.positions(pose.forward(delta))
         prev_prev_correction = prev_correction
@@ -474,14 +488,18 @@ def _optimize(motion: Motion, character: Character, *, reference: Motion | None 
         ms[t] = (time.perf_counter() - start) * 1e3
 
     # The final pass: smoothing over time, then the guard on whole frames. Each frame takes the first of
-    # these that has no more penalised pairs than its best checked candidate: the smoothed result, the
-    # result, the best checked candidate (against the input's count), the input.
+    # these with no more penalised pairs than its best checked candidate and than the input: the smoothed
+    # result, a blend of it with the result (a smaller jump), the result, the best checked candidate
+    # (against the input alone), else the input.
     start = time.perf_counter()
     levels = []
     if smooth_frames > 0 and nt > 1 and nv > 0 and np.any(primary):
         # Per-frame solves pick slightly different corrections frame to frame; a short Gaussian over time
         # removes that jitter (measured: jerk ratio 9.1 -> 1.8 on a deep-contact clip, FIE not worse).
-        levels.append((KEPT_SOLVED, gaussian_filter1d(primary, smooth_frames, axis=0, mode="nearest")))
+        smooth = gaussian_filter1d(primary, smooth_frames, axis=0, mode="nearest")
+        levels.append((KEPT_SOLVED, smooth))
+        for w in SMOOTH_BLENDS:
+            levels.append((KEPT_UNSMOOTHED, w * smooth + (1.0 - w) * primary))
         levels.append((KEPT_UNSMOOTHED, primary))
     else:
         levels.append((KEPT_SOLVED, primary))
@@ -557,7 +575,7 @@ def _solve(pose: FramePose, joints, verts, plan, objective, target: np.ndarray, 
     lo = np.maximum(d0 - step_bound, -max_angle)
     hi = np.minimum(d0 + step_bound, max_angle)
     res = minimize(scaled, d0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-                   options=dict(maxiter=max_iter if plan is not None else RELAX_ITER, maxcor=10,
+                   options=dict(maxiter=max_iter, maxcor=10,
                                 ftol=_FTOL, gtol=_GTOL))
     res.fun_object = fun
     return res.x.reshape(delta.shape), res
