@@ -32,7 +32,12 @@ EXPECTED = ({f"dataset-1_{n}.glb" for n in BANDAI} | {f"soldier__{c}.glb" for c 
 
 
 def _files(folder: Path) -> set[str]:
-    return {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+    """Output files, without the hidden settings records beside them (checked to exist for each)."""
+    out = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".")}
+    for name in out:
+        if not name.endswith(".json"):
+            assert (folder / name).with_name(f".{Path(name).name}.moma.json").is_file(), name
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -252,3 +257,20 @@ def test_info_prints_the_models_metadata(tiny_model, tmp_path, capsys, monkeypat
     monkeypatch.setenv("MOMA_MODEL", str(tmp_path / "absent.onnx"))
     assert moma_rt_main(["info"]) == 1
     assert "model file not found" in capsys.readouterr().err
+
+
+def test_changed_settings_make_outputs_out_of_date(tmp_path, data, tiny_model):
+    """A different --lambda or --method redoes the clip, the same settings skip it."""
+    from moma_rt.runtime.batch import BatchSettings, run_batch
+    src = tmp_path / "in"
+    src.mkdir()
+    clip = real_path("motions", "bandai-1", "data", "dataset-1_walk_normal_001.bvh")
+    (src / "walk.bvh").write_bytes(clip.read_bytes())
+    target = str(real_path("characters", "khronos", "CesiumMan.gltf"))
+    base = dict(target=target, out=str(tmp_path / "out"), format="npz", model=str(tiny_model), optimize=False)
+    first = run_batch([str(src)], BatchSettings(**base), progress=False)
+    assert len(first.done) == 1
+    same = run_batch([str(src)], BatchSettings(**base), progress=False)
+    assert len(same.skipped) == 1 and not same.done
+    other = run_batch([str(src)], BatchSettings(**base, method="copy"), progress=False)
+    assert len(other.done) == 1 and not other.skipped

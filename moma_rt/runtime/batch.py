@@ -4,7 +4,8 @@
 - ``--shard I/N`` keeps the jobs whose key (the output's relative name) hashes to I modulo N: stable across
   runs and machines, wherever each machine mounts the inputs, and disjoint across I.
 - Output names are deterministic: ``OUT/<relative folder>/<stem>[__<clip>].<format>``. An output newer
-  than its source, the target, the model and the mapping file is skipped unless ``force``.
+  than its source, the target, the model and the mapping file, and made with the same settings (recorded in
+  a hidden ``.<name>.moma.json`` beside it), is skipped unless ``force``.
 - Each worker process holds one onnxruntime session with ``threads`` threads, pinned to its own cores
   when the machine has enough, so workers x threads fits the cores.
 - A failing clip is recorded with its reason; the others go on.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import json
 import os
 import sys
 import time
@@ -25,6 +27,7 @@ from pathlib import Path
 
 from ..errors import MomaError
 from ..io import list_clips
+from ..io.atomic import write_text_atomic
 
 MOTION_SUFFIXES = (".bvh", ".npz", ".glb", ".gltf", ".txt", ".json")
 FORMATS = ("bvh", "glb", "npz")
@@ -143,10 +146,31 @@ def plan_jobs(sources: list[str], out: str | Path, fmt: str, shard: tuple[int, i
     return jobs, bad
 
 
-def up_to_date(job: Job, dependencies: list[str | None]) -> bool:
+def settings_fingerprint(settings: BatchSettings) -> str:
+    """What decides an output besides its source: changing any of it makes outputs out of date."""
+    from .. import __version__
+    keys = {k: getattr(settings, k) for k in ("target", "format", "model", "optimize", "lam", "method", "mapping")}
+    keys["version"] = __version__
+    return hashlib.sha1(json.dumps(keys, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def sidecar(output: str | Path) -> Path:
+    """The hidden file beside an output that records the settings that made it."""
+    out = Path(output)
+    return out.with_name(f".{out.name}.moma.json")
+
+
+def up_to_date(job: Job, dependencies: list[str | None], fingerprint: str | None = None) -> bool:
+    """The output exists, is newer than its source and dependencies, and was made with these settings."""
     out = Path(job.output)
     if not out.is_file():
         return False
+    if fingerprint is not None:
+        try:
+            if json.loads(sidecar(out).read_text(encoding="utf-8")).get("settings") != fingerprint:
+                return False
+        except (OSError, ValueError):
+            return False
     newest = max((Path(d).stat().st_mtime for d in [job.source, *dependencies] if d and Path(d).exists()),
                  default=0.0)
     return out.stat().st_mtime >= newest
@@ -186,6 +210,7 @@ def _run_job(job: Job) -> dict:
         result = _WORKER["retargeter"].retarget(job.source, _WORKER["target"], optimize=s.optimize, lam=s.lam,
                                                 method=s.method, mapping=s.mapping, clip=job.clip)
         result.save(job.output)
+        write_text_atomic(sidecar(job.output), json.dumps({"settings": settings_fingerprint(s), "source": job.label}))
         rep = result.report
         entry = {"source": job.label, "output": job.output, "frames": rep["frames"],
                  "seconds": round(time.perf_counter() - t, 3), "stages": rep["seconds"],
@@ -253,9 +278,10 @@ def run_batch(sources: list[str], settings: BatchSettings, shard: tuple[int, int
         except MomaError:
             model = None  # every job will say so
     deps = [settings.target, model, settings.mapping]
+    fingerprint = settings_fingerprint(settings)
     todo = []
     for job in jobs:
-        if not settings.force and up_to_date(job, deps):
+        if not settings.force and up_to_date(job, deps, fingerprint):
             report.skipped.append({"source": job.label, "output": job.output, "reason": "up to date"})
         else:
             todo.append(job)
