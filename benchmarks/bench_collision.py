@@ -105,7 +105,8 @@ def product_model(character, cache: dict):
 
 
 def mse_to_source(motion, character, source, source_height: float) -> float | None:
-    """MSE against the source clip on joints mapped to the same slot (each side divided by its height)."""
+    """MSE against the source clip on joints mapped to the same slot, positions relative to the hips, each
+    side divided by its height."""
     try:
         from moma_rt.slots import map_skeleton
     except ImportError:
@@ -123,8 +124,11 @@ def mse_to_source(motion, character, source, source_height: float) -> float | No
     ps = source.fk()[1]
     pt = motion.fk()[1]
     n = min(ps.shape[0], pt.shape[0])
-    ps = (ps[:n] - ps[:n, :1]) / source_height
-    pt = (pt[:n] - pt[:n, :1]) / character.height()
+    # Aligned on the hips (slot 0) of each side: a BVH root can be a floor joint.
+    hs = int(np.flatnonzero(ms == 0)[0]) if np.any(ms == 0) else 0
+    ht = int(np.flatnonzero(mt == 0)[0]) if np.any(mt == 0) else 0
+    ps = (ps[:n] - ps[:n, hs:hs + 1]) / source_height
+    pt = (pt[:n] - pt[:n, ht:ht + 1]) / character.height()
     d = ps[:, a] - pt[:, b]
     return float(np.mean(np.sum(d * d, axis=-1)))
 
@@ -153,7 +157,7 @@ def run_case(target, source, clip, frames, methods, cache, options):
                    jitter=jitter(out, motion) if motion.num_frames >= 4 else float("nan"),
                    ms_per_frame=s["ms_per_frame"], ms_median=float(np.median(rep.ms_per_frame)),
                    ms_steady=float(np.mean(rep.ms_per_frame[1:])) if motion.num_frames > 1 else s["ms_per_frame"],
-                   wall_ms=wall, kept=f"{s['frames_unsmoothed']}/{s['frames_checked']}/{s['frames_input']}",
+                   wall_ms=wall, kept=f"{s.get('frames_unsmoothed', '-')}/{s.get('frames_checked', '-')}/{s.get('frames_input', '-')}",
                    collisions_before=s["collisions_before"], collisions_after=s["collisions_after"],
                    iterations=s["iterations"], detections=s["detections"], load=os.getloadavg()[0],
                    per_frame=dict(ms=rep.ms_per_frame.tolist(), collisions=rep.collisions_before.tolist()))

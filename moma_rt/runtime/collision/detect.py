@@ -23,7 +23,7 @@ from .parts import allowed_joint_pairs, face_joints, normalise_groups
 # Seam duplicates are bit-identical in the files seen; the tolerance only absorbs rounding.
 DEFAULT_WELD_TOLERANCE = 1e-6
 # Measured on the real characters (docs/collision.md): every colliding pair of Xbot, Ybot and robot.glb
-# overlaps by under 0.05 (99.7% of Soldier's); the girl's hair and dress folds and the Wizard's robe and
+# overlaps by under 0.05 (99.4% of Soldier's); the girl's hair and dress folds and the Wizard's robe and
 # beard folds by 0.3-0.8.
 DEFAULT_MAX_WEIGHT_OVERLAP = 0.3
 
