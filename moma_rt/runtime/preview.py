@@ -217,12 +217,9 @@ def render_contact_sheet(path: str | Path, character: Character, motions: dict[s
                                    f"{character.skeleton.num_joints}")
     idx = pick_frames(first.num_frames, frames)
     if collision_model is None:
-        from .collision import CollisionModel
-        from .retargeter import joint_groups
+        from .retargeter import build_collision_model
 
-        rig = canonical_rig(character.skeleton)
-        collision_model = CollisionModel(character, joint_groups=joint_groups(rig),
-                                         rest_pose=(rig.canonical_rest, rig.canonical_positions))
+        collision_model = build_collision_model(character, canonical_rig(character.skeleton))
     faces = np.asarray(character.faces, dtype=np.int64)
     angle = _yaw_angle(first, idx)
     # Pose every shown frame of every motion, then one scale for the whole sheet.
@@ -344,14 +341,14 @@ def preview_files(result: str | Path, png: str | Path, *, target: str | Path | N
         source: the source clip: drawn as a skeleton, and, without ``before``, retargeted again without the
             optimizer (``method``, ``model``) for the "without optimization" row.
         before: the result without optimization, as a file.
-        clip: which clip of a glTF ``result`` (default the last: the writer appends the retargeted clip after
+        clip: which clip of a glTF ``result`` (default the first: the writer puts the retargeted clip before
             the character file's own); ``source_clip``: which clip of a glTF ``source`` (default the first).
     """
     from ..io import list_clips, load_character, load_motion
 
     result = Path(result)
     if clip is None and result.suffix.lower() in (".glb", ".gltf"):
-        clip = list_clips(result)[-1]  # the writer appends the retargeted clip after the file's own
+        clip = list_clips(result)[0]  # the writer puts the retargeted clip first
     if target is None and result.suffix.lower() not in (".glb", ".gltf"):
         raise InvalidDataError(f"{result.name} holds no mesh: give the character with --target", path=result)
     character = load_character(target if target is not None else result)

@@ -80,6 +80,15 @@ def variable_joints(rig: CanonicalRig) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
+def build_collision_model(character: Character, rig: CanonicalRig):
+    """A character's collision model as the shape stage uses it: slot-group parts, and contacts of both the
+    bind pose and the canonical T-pose never penalised."""
+    from .collision import CollisionModel
+
+    return CollisionModel(character, joint_groups=joint_groups(rig),
+                          rest_pose=[None, (rig.canonical_rest, rig.canonical_positions)])
+
+
 class Retargeter:
     """Retargets clips onto characters with the MoMa network (or the copy baseline) on onnxruntime.
 
@@ -222,14 +231,10 @@ class Retargeter:
 
         Contacts of the bind pose and of the canonical T-pose are both never penalised: a sleeve resting on
         an A-posed body, a hand touching a thigh in the T-pose."""
-        from .collision import CollisionModel
-
         key = id(character)
         cached = self._collision_models.get(key)
         if cached is None or cached[0] is not character:
-            model = CollisionModel(character, joint_groups=joint_groups(rig),
-                                   rest_pose=[None, (rig.canonical_rest, rig.canonical_positions)])
-            cached = (character, model)
+            cached = (character, build_collision_model(character, rig))
             self._collision_models = {key: cached}  # one target at a time is the common case
         return cached[1]
 
