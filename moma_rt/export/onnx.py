@@ -82,8 +82,8 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, data: Path | None = 
     training = {"data": ck.get("data_summary", {}), "split": ck.get("split", {}), "steps": ck.get("step"),
                 "validation": ck.get("validation"), "train_seconds": ck.get("train_seconds"),
                 "config": ck.get("config", {}),
-                "licences": {g: LICENCES[g] for g in ck.get("data_summary", {}).get("frames_by_group", {})
-                             if g in LICENCES},
+                "licences": {g: LICENCES[g] for g, n in ck.get("data_summary", {}).get("frames_by_group", {}).items()
+                             if g in LICENCES and n > 0},
                 "non_commercial": "bandai" in ck.get("data_summary", {}).get("frames_by_group", {})}
     info = ModelInfo(CONTRACT_VERSION, slots, cfg.window, float(ck["config"].get("fps", 30.0)), cfg.attention,
                      bool(ck.get("keep_observed", True)), training)
