@@ -290,6 +290,9 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
                     _hips_for(poor, poor_rig, rig), full.fps, full.name),
                 "MoMa": ctx.retargeter.retarget(poor, character, optimize=False, method="moma",
                                                 source_mapping=oracle).motion,
+                # The other inference choice: every slot from the network, observed ones included.
+                "MoMa (network output)": ctx.retargeter.retarget(poor, character, optimize=False, method="moma",
+                                                                 source_mapping=oracle, keep_observed=False).motion,
             }
             truth = _positions(full)
             for method, out in outputs.items():
