@@ -269,7 +269,7 @@ def test_quick_run_numbers_are_finite_and_complete(quick_run):
         assert set(c["rows"]) == set(protocols.ROWS)
         assert all(c["rows"][r][m] is not None for r in protocols.ROWS for m in ("mse", "fie", "sce", "foot_skate"))
     assert {r["masked"] for r in res["p2"]["rows"]} == set(protocols.MASK_COUNTS)
-    assert {r["method"] for r in res["p1"]["rows"]} == {"Copy (missing at rest)", "Nearest-parent fill", "MoMa"}
+    assert {r["method"] for r in res["p1"]["rows"]} == {"Copy (missing at rest)", "Nearest-parent fill", "MoMa", "MoMa (network output)"}
     speed = res["p4"]
     assert speed["pipeline_fps"] > 0 and speed["onnxruntime_fps"] > 0 and speed["torch"]["fps"] > 0
     assert speed["torch"]["max_abs_difference"] < 1e-3  # the same weights
