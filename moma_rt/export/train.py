@@ -216,7 +216,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         opt.step()
         step += 1
         if step % 25 == 0:
-            record(step=step, lr=opt.param_groups[0]["lr"], **{k: float(v) for k, v in loss.items()},
+            record(step=step, lr=opt.param_groups[0]["lr"], **{k: float(v.detach()) for k, v in loss.items()},
                    budget_seconds=round(budget_minutes() * 60.0, 1), wall_seconds=round(time.time() - start, 1))
         if step % cfg.validate_every == 0 or step == limit:
             val = validate(model, val_batches, cfg.rotation_weight)
