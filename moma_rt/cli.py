@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("result", help="the retargeted clip: GLB/glTF (holds the character), BVH or NPZ")
     v.add_argument("--png", required=True, help="the PNG to write")
     v.add_argument("--target", default=None, help="the character (needed for a BVH/NPZ result)")
-    v.add_argument("--clip", default=None, help="clip name of a glTF result (default: the last, the retargeted one)")
+    v.add_argument("--clip", default=None, help="clip name of a glTF result (default: the first, the retargeted one)")
     v.add_argument("--source", default=None, help="the source clip: drawn, and retargeted without the optimizer")
     v.add_argument("--source-clip", default=None, help="clip name of a glTF source")
     v.add_argument("--before", default=None, help="the result without optimization, as a file")
