@@ -222,7 +222,7 @@ def test_cross_fade_hides_disagreeing_windows(monkeypatch):
     static = np.zeros((src.slots.num_slots, 4))
 
     def largest_step():
-        pred = predict_slot_rotations(fake, rot, src.present, static, keep_observed=False)
+        pred = predict_slot_rotations(fake, rot, src.present, static, keep_observed=False, smooth_frames=0)
         return float(quat.angle(quat.mul(quat.conj(pred[:-1]), pred[1:])).max())
 
     assert largest_step() <= 1.05 * drift  # never more than one window's own per-frame change
@@ -321,20 +321,51 @@ def test_blocks_do_not_change_the_result(tiny, monkeypatch):
     whole = predict_slot_rotations(tiny.session, rot, src.present, tgt.static_token())
     monkeypatch.setattr(network, "FINISH_BLOCK", 7)
     blocked = predict_slot_rotations(tiny.session, rot, src.present, tgt.static_token())
-    np.testing.assert_array_equal(blocked, whole)
+    np.testing.assert_allclose(blocked, whole, atol=1e-12)
     # A per-frame mask (masked reconstruction) that repeats the slot mask gives the same result.
     per_frame = np.broadcast_to(src.present, rot.shape[:2]).copy()
-    np.testing.assert_array_equal(predict_slot_rotations(tiny.session, rot, per_frame, tgt.static_token()), whole)
+    np.testing.assert_allclose(predict_slot_rotations(tiny.session, rot, per_frame, tgt.static_token()), whole,
+                               atol=1e-12)
     per_frame[10:20, src.slots.index("hand_l")] = False  # and one that differs changes those frames only
     masked = predict_slot_rotations(tiny.session, rot, per_frame, tgt.static_token())
     changed = np.flatnonzero(np.abs(masked - whole).max(axis=(1, 2)) > 0)
-    assert changed.size and changed.min() >= 10 - tiny.session.window and changed.max() < 20 + tiny.session.window
+    reach = tiny.session.window + int(4 * network.SMOOTH_FRAMES + 0.5)  # a window, and the smoothing's halo
+    assert changed.size and changed.min() >= 10 - reach and changed.max() < 20 + reach
     hips = np.zeros((rot.shape[0], 3))
     one = retargeter._to_motion_in_blocks(tgt, whole, hips, motion.fps, "x", block=10**9)
     many = retargeter._to_motion_in_blocks(tgt, whole, hips, motion.fps, "x", block=50)
     assert many.num_frames == one.num_frames == motion.num_frames
     np.testing.assert_allclose(many.rotations, one.rotations, atol=1e-14)
     np.testing.assert_allclose(many.root_positions, one.root_positions, atol=1e-12)
+
+
+def test_temporal_smoothing_of_the_network_output():
+    from moma_rt.runtime.network import smooth_over_time
+
+    rng = np.random.default_rng(0)
+    t = 200
+    angle = np.linspace(0, 2.0, t)[:, None]  # a smooth turn about x for 3 slots, plus noise
+    axis = np.array([1.0, 0.0, 0.0])
+    clean = quat.from_rotvec(np.broadcast_to(axis, (t, 3, 3)) * angle[..., None])
+    noisy = quat.normalize(clean + rng.normal(scale=0.02, size=clean.shape))
+    flipped = noisy * np.where(rng.random((t, 3, 1)) < 0.5, -1.0, 1.0)  # random signs: the same rotations
+    out = smooth_over_time(flipped, 1.0)
+    assert np.allclose(np.linalg.norm(out, axis=-1), 1.0)
+    assert np.all(np.sum(out * flipped, axis=-1) > 0)  # each frame keeps its input's sign
+
+    def err(q):
+        return np.mean(1.0 - np.abs(np.sum(q * clean, axis=-1)))
+
+    def jerk(q):
+        q = q * np.sign(np.sum(q * clean, axis=-1, keepdims=True))
+        return np.mean(np.abs(np.diff(q, n=3, axis=0)))
+
+    assert err(out) < 0.5 * err(noisy) and jerk(out) < 0.2 * jerk(noisy)
+    np.testing.assert_allclose(smooth_over_time(clean[:1].repeat(9, 0), 1.0), clean[:1].repeat(9, 0), atol=1e-12)
+    # Cut anywhere, with the halo the runtime gives, the interior is the same.
+    whole = smooth_over_time(flipped, 1.0)
+    part = smooth_over_time(flipped[50:120], 1.0)
+    np.testing.assert_allclose(part[4:-4], whole[54:116], atol=1e-12)
 
 
 def test_network_stage_memory_is_the_output_plus_a_constant(tiny):
