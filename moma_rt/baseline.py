@@ -48,7 +48,7 @@ def floor_shift(motion: Motion, character: Character, height: float, frames: int
     idx = np.unique(np.linspace(0, motion.num_frames - 1, min(frames, motion.num_frames)).astype(np.int64))
     tr = motion.local_translations()
     wr, wp = motion.skeleton.fk(motion.rotations[idx], motion.root_positions[idx], None if tr is None else tr[idx])
-    lowest = character.skin(wr, wp)[:, :, 1].min(axis=1)
+    lowest = character.skin_heights(wr, wp).min(axis=1)
     shift = -float(np.percentile(lowest, 5))
     return shift if abs(shift) <= MAX_FLOOR_SHIFT * height else 0.0
 

@@ -236,6 +236,12 @@ def test_skinning_matches_independent_evaluation(data, rel, clip):
     assert worst < 1e-5
     # The pose really moves, so the comparison is not a rest-pose tautology.
     assert np.abs(expected[1] - expected[2]).max() > 1e-2 * h
+    # Batched skinning, and the heights-only variant the floor planting uses, give the same vertices.
+    frames = [int(round((t - t0) * m.fps)) for t in times]
+    batch = c.skin(wr[frames], wp[frames])
+    for f, ref in zip(range(len(frames)), expected):
+        assert np.abs(batch[f] - ref).max() < 1e-5 * h
+    np.testing.assert_allclose(c.skin_heights(wr[frames], wp[frames]), batch[..., 1], rtol=0, atol=1e-12 * h)
 
 
 # -- malformed inputs ----------------------------------------------------------------------------------

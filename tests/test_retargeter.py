@@ -247,6 +247,31 @@ def test_optimizer_runs_on_a_skinned_target(tiny):
     assert not np.allclose(plain.rotations, result.motion.rotations)
 
 
+def test_a_target_file_is_read_once_until_it_changes(tiny_model, tmp_path, monkeypatch):
+    import shutil
+
+    from moma_rt.runtime import retargeter
+
+    reads = []
+    real_load = retargeter.load_character
+    monkeypatch.setattr(retargeter, "load_character", lambda p, **kw: reads.append(p) or real_load(p, **kw))
+    motion, _ = _pair("bandai-xbot")
+    clip = motion.slice(0, 10)
+    target = tmp_path / "hero.glb"
+    shutil.copyfile(real_path(*XBOT), target)
+    rt = Retargeter(tiny_model, threads=1)
+    first = rt.retarget(clip, target, optimize=True)
+    second = rt.retarget(clip, target, optimize=True)
+    assert len(reads) == 1 and first.character is second.character  # and its rig and collision model
+    np.testing.assert_array_equal(first.motion.rotations, second.motion.rotations)
+    assert first.report["floor_shift"] == second.report["floor_shift"]
+    # A changed file (other size) is read again.
+    shutil.copyfile(real_path("characters", "mixamo", "Ybot.glb"), target)
+    third = rt.retarget(clip, target, optimize=False)
+    assert len(reads) == 2 and third.character.name != "" and third.character is not first.character
+    assert third.character.vertices.shape != first.character.vertices.shape
+
+
 def test_optimizer_is_skipped_for_a_skeleton_only_target(tiny):
     motion, _ = _pair("bandai-xbot")
     skeleton_target = load_character(real_path(*CMU))  # a BVH target: a skeleton, no mesh

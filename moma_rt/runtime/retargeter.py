@@ -105,6 +105,7 @@ class Retargeter:
         self.batch_size = batch_size
         self._session: ModelSession | None = None
         self._collision_models: dict = {}
+        self._targets: dict = {}  # the last target read from a file, and its canonical rig
 
     @property
     def session(self) -> ModelSession:
@@ -136,7 +137,7 @@ class Retargeter:
         times: dict[str, float] = {}
         t0 = time.perf_counter()
         motion = source if isinstance(source, Motion) else load_motion(source, clip=clip)
-        character = target if isinstance(target, Character) else load_character(target)
+        character = target if isinstance(target, Character) else self._load_target(target)
         if motion.num_frames == 0:
             raise MomaError("the source clip has no frames", path=None if isinstance(source, Motion) else source)
         times["read"] = time.perf_counter() - t0
@@ -145,7 +146,7 @@ class Retargeter:
         src_map = _mapping(motion.skeleton, source_mapping)
         tgt_map = _mapping(character.skeleton, mapping)
         src_rig = canonical_rig(motion.skeleton, src_map, motion=motion)
-        tgt_rig = canonical_rig(character.skeleton, tgt_map)
+        tgt_rig = self._target_rig(character, tgt_map)
         missing = [s for s in KEY_SLOTS if not tgt_rig.present[tgt_rig.slots.index(s)]]
         if missing:
             raise MappingError(f"target {character.name!r} has no joints for {missing}; give a mapping file",
@@ -225,6 +226,30 @@ class Retargeter:
         out = _to_motion_in_blocks(tgt, pred, hips, motion.fps, motion.name)
         times["to_target"] = time.perf_counter() - t
         return out, times, keep
+
+    def _load_target(self, path: str | Path) -> Character:
+        """The target character, read once for a batch of clips onto the same unchanged file."""
+        path = Path(path)
+        try:
+            st = path.stat()
+            key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+        except OSError:
+            return load_character(path)  # let the reader name the problem
+        cached = self._targets.get("file")
+        if cached is None or cached[0] != key:
+            cached = (key, load_character(path))
+            self._targets = {"file": cached}
+        return cached[1]
+
+    def _target_rig(self, character: Character, mapping: SlotMapping | None) -> CanonicalRig:
+        """The target's canonical rig, built once per character when no mapping override is given."""
+        if mapping is not None:
+            return canonical_rig(character.skeleton, mapping)
+        cached = self._targets.get("rig")
+        if cached is None or cached[0] is not character:
+            cached = (character, canonical_rig(character.skeleton))
+            self._targets["rig"] = cached
+        return cached[1]
 
     def collision_model(self, character: Character, rig: CanonicalRig):
         """The character's collision model, built once and reused for every clip onto it.
