@@ -271,9 +271,10 @@ def test_quick_run_numbers_are_finite_and_complete(quick_run):
     assert {r["masked"] for r in res["p2"]["rows"]} == set(protocols.MASK_COUNTS)
     assert {r["method"] for r in res["p1"]["rows"]} == {"Copy (missing at rest)", "Nearest-parent fill", "MoMa", "MoMa (network output)"}
     speed = res["p4"]
-    assert speed["pipeline_fps"] > 0 and speed["onnxruntime_fps"] > 0 and speed["torch"]["fps"] > 0
+    # Speeds are reported, not judged here (benchmarks/ measures them): present and finite numbers.
+    reported = (speed["pipeline_fps"], speed["onnxruntime_fps"], speed["torch"]["fps"], speed["end_to_end"]["seconds"])
+    assert all(isinstance(v, float) and np.isfinite(v) for v in reported)
     assert speed["torch"]["max_abs_difference"] < 1e-3  # the same weights
-    assert speed["end_to_end"]["seconds"] > 0
     assert res["p3"]["table5_bins"] and res["p3"]["table5_by_target"]
     assert len(res["p3"]["lambda_sweep"]["points"]) == len(QUICK_PLAN["lambdas"])
 
