@@ -105,12 +105,7 @@ class Character:
 
         (T, J, 4), (T, J, 3) -> (T, V)
         """
-        if self.vertices is None:
-            raise InvalidDataError(f"character {self.name!r} has no mesh to skin")
-        m = self.skinning_transforms(np.asarray(world_rotations), np.asarray(world_positions))[:, :, 1]  # (T, J, 4)
-        t, j = m.shape[:2]
-        blended = (self.weight_matrix @ np.moveaxis(m, 1, 0).reshape(j, t * 4)).reshape(-1, t, 4)
-        return np.einsum("vtk,vk->tv", blended[..., :3], self.vertices, optimize=True) + blended[..., 3].T
+        return self._skin_rows(np.asarray(world_rotations), np.asarray(world_positions), slice(1, 2))[..., 0]
 
     def skin(self, world_rotations: np.ndarray, world_positions: np.ndarray) -> np.ndarray:
         """Linear blend skinning of a batch of frames.
@@ -122,20 +117,23 @@ class Character:
         Returns:
             Posed vertex positions, (T, V, 3) or (V, 3).
         """
-        if self.vertices is None:
-            raise InvalidDataError(f"character {self.name!r} has no mesh to skin")
         single = np.ndim(world_rotations) == 2
         wr = np.asarray(world_rotations)[None] if single else np.asarray(world_rotations)
         wp = np.asarray(world_positions)[None] if single else np.asarray(world_positions)
-        m = self.skinning_transforms(wr, wp)  # (T, J, 3, 4)
-        t, j = m.shape[:2]
-        # Blend the joint transforms per vertex with one sparse product: (V, J) @ (J, T*12).
-        blended = self.weight_matrix @ np.moveaxis(m, 1, 0).reshape(j, t * 12)
-        blended = blended.reshape(-1, t, 3, 4)
+        out = self._skin_rows(wr, wp, slice(0, 3))
+        return out[0] if single else out
+
+    def _skin_rows(self, wr: np.ndarray, wp: np.ndarray, rows: slice) -> np.ndarray:
+        """Coordinates ``rows`` (x, y, z) of the skinned vertices. (T, J, 4), (T, J, 3) -> (T, V, len(rows))"""
+        if self.vertices is None:
+            raise InvalidDataError(f"character {self.name!r} has no mesh to skin")
+        m = self.skinning_transforms(wr, wp)[:, :, rows]  # (T, J, R, 4)
+        t, j, r = m.shape[:3]
+        # Blend the joint transforms per vertex with one sparse product: (V, J) @ (J, T*R*4).
+        blended = (self.weight_matrix @ np.moveaxis(m, 1, 0).reshape(j, t * r * 4)).reshape(-1, t, r, 4)
         # Homogeneous vertices, and a contraction order numpy picks (5x faster than the default einsum).
         homogeneous = np.concatenate([self.vertices, np.ones((len(self.vertices), 1))], axis=1)
-        out = np.einsum("vtij,vj->tvi", blended, homogeneous, optimize=True)
-        return out[0] if single else out
+        return np.einsum("vtij,vj->tvi", blended, homogeneous, optimize=True)
 
     def dominant_joints(self) -> np.ndarray:
         """The joint with the largest skin weight for each vertex. (V,) int"""

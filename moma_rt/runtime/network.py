@@ -68,8 +68,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     halo = int(4.0 * smooth_frames + 0.5) if smooth_frames > 0 else 0
     before = acc[:0].copy()
     for a in range(0, t, FINISH_BLOCK):
-        sl = slice(a, a + FINISH_BLOCK)
         b = min(a + FINISH_BLOCK, t)
+        sl = slice(a, b)
         if halo:
             lead = len(before)
             raw = np.concatenate([before, acc[a:min(b + halo, t)]])

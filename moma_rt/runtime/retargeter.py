@@ -105,7 +105,8 @@ class Retargeter:
         self.batch_size = batch_size
         self._session: ModelSession | None = None
         self._collision_models: dict = {}
-        self._targets: dict = {}  # the last target read from a file, and its canonical rig
+        self._target_file: tuple | None = None  # ((path, mtime, size), Character) of the last target file
+        self._target_rig: tuple | None = None  # (Character, CanonicalRig) of the last target
 
     @property
     def session(self) -> ModelSession:
@@ -146,7 +147,7 @@ class Retargeter:
         src_map = _mapping(motion.skeleton, source_mapping)
         tgt_map = _mapping(character.skeleton, mapping)
         src_rig = canonical_rig(motion.skeleton, src_map, motion=motion)
-        tgt_rig = self._target_rig(character, tgt_map)
+        tgt_rig = self._rig_of_target(character, tgt_map)
         missing = [s for s in KEY_SLOTS if not tgt_rig.present[tgt_rig.slots.index(s)]]
         if missing:
             raise MappingError(f"target {character.name!r} has no joints for {missing}; give a mapping file",
@@ -235,21 +236,17 @@ class Retargeter:
             key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
         except OSError:
             return load_character(path)  # let the reader name the problem
-        cached = self._targets.get("file")
-        if cached is None or cached[0] != key:
-            cached = (key, load_character(path))
-            self._targets = {"file": cached}
-        return cached[1]
+        if self._target_file is None or self._target_file[0] != key:
+            self._target_file = (key, load_character(path))
+        return self._target_file[1]
 
-    def _target_rig(self, character: Character, mapping: SlotMapping | None) -> CanonicalRig:
+    def _rig_of_target(self, character: Character, mapping: SlotMapping | None) -> CanonicalRig:
         """The target's canonical rig, built once per character when no mapping override is given."""
         if mapping is not None:
             return canonical_rig(character.skeleton, mapping)
-        cached = self._targets.get("rig")
-        if cached is None or cached[0] is not character:
-            cached = (character, canonical_rig(character.skeleton))
-            self._targets["rig"] = cached
-        return cached[1]
+        if self._target_rig is None or self._target_rig[0] is not character:
+            self._target_rig = (character, canonical_rig(character.skeleton))
+        return self._target_rig[1]
 
     def collision_model(self, character: Character, rig: CanonicalRig):
         """The character's collision model, built once and reused for every clip onto it.
