@@ -3,9 +3,17 @@ FK table of a target character for the loss.
 
 Masks (the paper's scheme, as inputs so ``forward`` stays deterministic):
 - slots the source character lacks (its slot set, intersected with the clip's own);
-- M random observed slots (M = 10 by default), either for the whole window or drawn per frame;
+- poorer skeletons: with some probability, whole patterns absent for the window (every finger, the distal
+  finger links, spine links or the neck, toes, the head end);
+- M random observed slots (M drawn from ``random_slots_min..random_slots``), either for the whole window or
+  drawn per frame;
 - with some probability, a random span of frames with every slot masked.
+Leaf joints held still: with some probability the clip's fingers and end slots are held at the rest pose or
+at one frame's pose, in the input and the truth alike, so predicting motion there is an error.
 Mirroring (left/right swap across the sagittal plane) doubles the clips.
+
+Model v2 input: unobserved tokens carry the heuristic fill (``moma_rt.fills``), computed over the window
+with ``context`` extra frames on each side, as the runtime computes it over the whole clip.
 """
 
 from __future__ import annotations
@@ -14,14 +22,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import quat
 from ..features import mirror_rotations, mirror_slots
+from ..fills import heuristic_fill
 from ..slots import SlotSet
 from .data import ClipData, Dataset, RigTable
 
 
 @dataclass
 class MaskConfig:
-    random_slots: int = 10          # M, the paper's best
+    random_slots: int = 10          # M, the paper's best (the most drawn when random_slots_min is smaller)
+    random_slots_min: int | None = None  # None: always M
+    absent_prob: float = 0.0        # drop whole patterns of a poorer skeleton (fingers, spine links, ...)
+    still_prob: float = 0.0         # hold the clip's fingers and end slots still (rest or one frame)
+    context: int = 16               # frames of context on each side for the input's temporal fill
     per_frame_prob: float = 0.5     # draw the M slots per frame instead of per window
     span_prob: float = 0.25         # mask every slot over a span of frames
     max_span: int = 8
@@ -65,8 +79,11 @@ class Sampler:
     """Draws training or validation batches from a Dataset."""
 
     def __init__(self, ds: Dataset, window: int, masks: MaskConfig, held_out: bool = False,
-                 group_weights: dict[str, float] | None = None, seed: int = 0):
+                 group_weights: dict[str, float] | None = None, seed: int = 0, fill: bool = False,
+                 mean_local: np.ndarray | None = None):
         self.slots: SlotSet = ds.slots
+        self.fill = fill
+        self.mean_local = mean_local
         self.window = window
         self.masks = masks
         self.rng = np.random.default_rng(seed)
@@ -81,6 +98,9 @@ class Sampler:
         self.mirror = mirror_slots(self.slots)
         self.kind_body = np.array([k == "body" for k in self.slots.kinds])
         self.hips = self.slots.index("hips")
+        self.patterns = absent_patterns(self.slots)
+        kinds = self.slots.kinds
+        self.leaf = np.array([k in ("finger", "end") for k in kinds])
         # Sampling weight per clip: group weight shared by the group's clips in proportion to length.
         groups = sorted({c.group for c in self.clips})
         gw = group_weights or {}
@@ -94,40 +114,51 @@ class Sampler:
     def sample(self, batch_size: int) -> Batch:
         rng, m = self.rng, self.masks
         s, win = self.slots.num_slots, self.window
+        ctx = m.context if self.fill else 0
+        span = win + 2 * ctx
         n_rigs = len(self.rig_keys)
-        rot = np.zeros((batch_size, win, s, 4), np.float32)
+        rot = np.zeros((batch_size, span, s, 4), np.float32)
         truth = np.zeros_like(rot)
-        mask = np.zeros((batch_size, win, s), np.float32)
+        mask = np.zeros((batch_size, span, s), bool)
         rig_of = np.zeros(batch_size, np.int64)
         slot_w = np.zeros((batch_size, s), np.float32)
         for b in range(batch_size):
             clip = self.clips[rng.choice(len(self.clips), p=self.clip_p)]
             t = clip.rotations.shape[0]
             start = int(rng.integers(0, max(t - win, 0) + 1))
-            idx = np.minimum(np.arange(start, start + win), t - 1)  # short clips hold their last frame
+            # Short clips hold their last frame; the context frames are clamped to the clip.
+            idx = np.clip(np.arange(start - ctx, start + win + ctx), 0, t - 1)
             window = clip.rotations[idx]
             present = clip.present.copy()
             if rng.random() < m.mirror_prob:
                 window = mirror_rotations(window, self.mirror)
                 present = present[self.mirror]
+            if rng.random() < m.still_prob:
+                window = self.hold_leaves(window, present, rng)
             own = self.rig_index.get(clip.rig_key, -1)
             src = own if (own >= 0 and rng.random() < m.own_source_prob) else int(rng.integers(n_rigs))
             tgt = own if (own >= 0 and rng.random() < m.own_target_prob) else int(rng.integers(n_rigs))
             observed = present & self.tables["present"][src]
-            obs = np.broadcast_to(observed, (win, s)).copy()
+            if rng.random() < m.absent_prob:
+                for pattern in self.patterns.values():
+                    if rng.random() < 0.5:
+                        observed &= ~pattern[int(rng.integers(len(pattern)))]
+            obs = np.broadcast_to(observed, (span, s)).copy()
             candidates = np.flatnonzero(observed)
             candidates = candidates[candidates != self.hips]
-            k = min(m.random_slots, len(candidates) // 2)  # small rigs (DeepMimic: 14) keep half their slots
+            top = min(m.random_slots, len(candidates) // 2)  # small rigs (DeepMimic: 14) keep half their slots
+            low = top if m.random_slots_min is None else min(m.random_slots_min, top)
+            k = int(rng.integers(low, top + 1)) if top > 0 else 0
             if k > 0:
                 if rng.random() < m.per_frame_prob:
-                    keys = rng.random((win, len(candidates)))
+                    keys = rng.random((span, len(candidates)))
                     drop = np.argsort(keys, axis=1)[:, :k]
-                    obs[np.arange(win)[:, None], candidates[drop]] = False
+                    obs[np.arange(span)[:, None], candidates[drop]] = False
                 else:
                     obs[:, rng.choice(candidates, size=k, replace=False)] = False
             if rng.random() < m.span_prob:
                 length = int(rng.integers(1, m.max_span + 1))
-                s0 = int(rng.integers(0, max(win - length, 0) + 1))
+                s0 = ctx + int(rng.integers(0, max(win - length, 0) + 1))
                 obs[s0:s0 + length] = False
             rot[b] = np.where(obs[..., None], window, 0.0)
             mask[b] = obs
@@ -135,6 +166,11 @@ class Sampler:
             rig_of[b] = tgt
             # Rotations are compared where the clip has real data and the target has the slot.
             slot_w[b] = present & self.tables["present"][tgt]
+        if self.fill:
+            rot = heuristic_fill(rot, mask, self.slots, self.mean_local).astype(np.float32)
+        keep = slice(ctx, ctx + win)
+        rot, truth = np.ascontiguousarray(rot[:, keep]), np.ascontiguousarray(truth[:, keep])
+        mask = mask[:, keep].astype(np.float32)
         tb = self.tables
         bone_slot = tb["bone_slot"][rig_of]
         # Joints whose chain runs through a non-body slot the clip never had (fingers of a Bandai clip)
@@ -145,3 +181,42 @@ class Sampler:
         blocked = np.einsum("bij,bj->bi", path, (~bone_ok).astype(np.float32)) > 0
         joint_w = (tb["valid"][rig_of] & ~blocked).astype(np.float32)
         return Batch(rot, mask, tb["static"][rig_of], truth, tb["bones"][rig_of], bone_slot, path, joint_w, slot_w)
+
+    def hold_leaves(self, window: np.ndarray, present: np.ndarray, rng) -> np.ndarray:
+        """The window with its fingers and end slots held still relative to their parents: at the rest pose
+        (identity local rotation) or at one frame's local rotation. (L, S, 4) -> (L, S, 4)"""
+        out = window.astype(np.float64).copy()
+        parents = self.slots.parents
+        frame = None if rng.random() < 0.5 else int(rng.integers(window.shape[0]))
+        for slot in np.flatnonzero(self.leaf & present):
+            p = int(parents[slot])
+            if frame is None:
+                local = quat.identity()
+            else:
+                local = quat.mul(quat.conj(window[frame, p]), window[frame, slot])
+            out[:, slot] = quat.mul(out[:, p], local)
+        return quat.standardize(out).astype(np.float32)
+
+
+def absent_patterns(slots: SlotSet) -> dict[str, list[np.ndarray]]:
+    """What poorer skeletons lack, as alternatives per pattern: each a (S,) bool of the slots removed.
+
+    fingers: every finger link; distal: finger links 2 and 3, or 3 only; spine: spine1, spine2, both, or the
+    neck; toes: toes and toe ends, or toe ends only; head_end.
+    """
+    names, kinds = slots.names, slots.kinds
+
+    def of(pred) -> np.ndarray:
+        return np.array([bool(pred(n, k)) for n, k in zip(names, kinds)])
+
+    def link(n: str) -> int:
+        return int(n.rstrip("_lr")[-1]) if n.rstrip("_lr")[-1:].isdigit() else 0
+
+    return {
+        "fingers": [of(lambda n, k: k == "finger")],
+        "distal": [of(lambda n, k: k == "finger" and link(n) >= 2), of(lambda n, k: k == "finger" and link(n) == 3)],
+        "spine": [of(lambda n, k: n == "spine1"), of(lambda n, k: n == "spine2"),
+                  of(lambda n, k: n in ("spine1", "spine2")), of(lambda n, k: n == "neck")],
+        "toes": [of(lambda n, k: n.startswith("toe")), of(lambda n, k: n.startswith("toe_end"))],
+        "head_end": [of(lambda n, k: n == "head_end")],
+    }

@@ -1,7 +1,10 @@
 """The masked pose auto-encoder (torch). Exportable: plain linear layers, reshapes, matmuls and softmax.
 
-One token per (frame, slot): the slot's heading-free canonical quaternion through Linear(4, d) and
-LeakyReLU; masked and absent tokens carry the zero quaternion (the paper's best masking). Added to each
+One token per (frame, slot): the slot's heading-free canonical quaternion and its observed bit through
+Linear(5, d) and LeakyReLU. Masked and absent tokens carry the heuristic fill of ``moma_rt.fills``
+(temporal interpolation, chain fill, mean pose), and the decoded quaternion is a correction applied to the
+input token, initialised to none: the untrained model is the heuristic. (``residual=False`` is model v1:
+zero quaternions for masked tokens, the paper's masking, and the rotation decoded directly.) Added to each
 token: a learnable spatial embedding (per slot), a learnable temporal one (per frame of the window), and the
 target's static token embedded per slot (rest offset / height and presence), which selects the target's
 joints and describes its proportions, so a character never seen in training can be a target. A pre-norm
@@ -31,6 +34,9 @@ class ModelConfig:
     ffn_mult: int = 2
     attention: str = "factorized"
     dropout: float = 0.0
+    # Model v2: unobserved tokens carry the heuristic fill (moma_rt.fills) and the mask as a fifth input
+    # channel, and the network predicts a rotation on top of its input, starting from none at all.
+    residual: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -38,6 +44,16 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of (..., 4) quaternions (w, x, y, z); ``a`` need not be unit."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], dim=-1)
 
 
 class Attention(nn.Module):
@@ -112,22 +128,33 @@ class MaskedPoseAutoencoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.token = nn.Linear(4, d)
+        self.token = nn.Linear(5 if cfg.residual else 4, d)
         self.static = nn.Sequential(nn.Linear(4, d), nn.LeakyReLU(0.1), nn.Linear(d, d))
         self.spatial = nn.Parameter(torch.randn(cfg.num_slots, d) * 0.02)
         self.temporal = nn.Parameter(torch.randn(cfg.window, d) * 0.02)
+        self.register_buffer("unit", torch.tensor([1.0, 0.0, 0.0, 0.0]), persistent=False)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, 4)
+        if cfg.residual:
+            # An untrained residual model returns its input: the heuristic fill where a slot is unobserved.
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
 
     def forward(self, rotations: torch.Tensor, source_mask: torch.Tensor, target_static: torch.Tensor) -> torch.Tensor:
         w = rotations.shape[1]
-        x = rotations * source_mask.unsqueeze(-1)
+        if self.cfg.residual:
+            x = torch.cat([rotations, source_mask.unsqueeze(-1)], dim=-1)
+        else:
+            x = rotations * source_mask.unsqueeze(-1)
         h = F.leaky_relu(self.token(x), 0.1)
         h = h + self.spatial + self.temporal[:w].unsqueeze(1) + self.static(target_static).unsqueeze(1)
         for blk in self.blocks:
             h = blk(h)
         q = self.head(self.norm(h))
+        if self.cfg.residual:
+            # A correction in the heading-free world frame, applied to the input: (1 + q) normalised, times x.
+            q = quat_mul(q + self.unit, rotations)
         return q / torch.clamp(torch.linalg.vector_norm(q, dim=-1, keepdim=True), min=1e-6)
 
     def num_parameters(self) -> int:

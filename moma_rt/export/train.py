@@ -25,6 +25,7 @@ import torch
 
 from ..paths import data_dir
 from ..slots import default_slots
+from ..fills import mean_local_rotations
 from .batches import Batch, MaskConfig, Sampler
 from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
 from .model import MaskedPoseAutoencoder, ModelConfig
@@ -52,6 +53,9 @@ class TrainConfig:
                                                          "deepmimic": 0.12, "creatures": 0.05, "cmu": 0.03})
     limit_per_group: int | None = None
     split: str | None = None  # a split file; None: models/split_v1.json
+    # "steps": the learning rate follows the step count only, so a run gives the same model whatever
+    # machine, load or interruptions it met (max_minutes is then only a safety stop). "budget": model v1's.
+    schedule: str = "steps"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -135,11 +139,13 @@ def prepare_dataset(cfg: TrainConfig, data: Path, cache_dir: Path, log) -> Datas
 
 
 def lr_at(step: int, cfg: TrainConfig, minutes: float = 0.0) -> float:
-    """Linear warm-up, then a cosine decay driven by whichever budget (steps or minutes) runs out first."""
+    """Linear warm-up, then a cosine decay over ``max_steps`` (with ``schedule="budget"``, over whichever
+    budget, steps or minutes, runs out first; that one depends on the machine, so it does not reproduce)."""
     if step < cfg.warmup_steps:
         return cfg.learning_rate * (step + 1) / cfg.warmup_steps
-    progress = max((step - cfg.warmup_steps) / max(1, cfg.max_steps - cfg.warmup_steps),
-                   minutes / max(cfg.max_minutes, 1e-9))
+    progress = (step - cfg.warmup_steps) / max(1, cfg.max_steps - cfg.warmup_steps)
+    if cfg.schedule == "budget":
+        progress = max(progress, minutes / max(cfg.max_minutes, 1e-9))
     progress = min(1.0, progress)
     return cfg.learning_rate * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
@@ -162,19 +168,29 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         f"{summary['clips_held_out']} held-out; {len(summary['characters_train'])} train characters")
     slots = default_slots()
     cfg.model.num_slots = slots.num_slots
+    # The fill of slots no clip frame gives: the training clips' mean pose (local rotations), kept with
+    # the model so the runtime fills the same way.
+    train_clips = ds.train_clips()
+    mean_local = mean_local_rotations([c.rotations for c in train_clips], [c.present for c in train_clips], slots)
+    fill = cfg.model.residual
     model = MaskedPoseAutoencoder(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     step, best, elapsed_before = 0, float("inf"), 0.0
     ckpt_path = out / "checkpoint.pt"
+    train_sampler = Sampler(ds, cfg.model.window, cfg.masks, False, cfg.group_weights, cfg.seed, fill, mean_local)
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, best = ck["step"], ck.get("best_validation", float("inf"))
         elapsed_before = ck.get("train_seconds", 0.0)
+        if "sampler_state" in ck:
+            # The batches go on where they stopped: a resumed run is the uninterrupted one.
+            train_sampler.rng.bit_generator.state = ck["sampler_state"]
+        else:
+            train_sampler.rng = np.random.default_rng(cfg.seed + step)
         log(f"resumed from step {step}")
-    train_sampler = Sampler(ds, cfg.model.window, cfg.masks, False, cfg.group_weights, cfg.seed + step)
-    val_sampler = Sampler(ds, cfg.model.window, cfg.masks, True, None, 12345)
+    val_sampler = Sampler(ds, cfg.model.window, cfg.masks, True, None, 12345, fill, mean_local)
     val_batches = [to_torch(val_sampler.sample(cfg.batch_size)) for _ in range(cfg.validation_batches)]
     log(f"model: {model.num_parameters()} parameters, attention {cfg.model.attention}, "
         f"d {cfg.model.d_model}, layers {cfg.model.layers}, window {cfg.model.window}")
@@ -192,6 +208,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         meta = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
                 "config": cfg.to_dict(), "model_config": cfg.model.to_dict(), "slots": slots.to_json(),
                 "data_summary": summary, "split": ds.split.to_dict(), "best_validation": best,
+                "mean_local": mean_local.tolist(), "sampler_state": batches.state,
                 "validation": val, "train_seconds": budget_minutes() * 60.0,
                 "wall_seconds": time.time() - start}
         tmp = path.with_suffix(".tmp")
@@ -199,6 +216,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         os.replace(tmp, path)
 
     val = None
+    batches = Prefetcher(train_sampler, cfg.batch_size)
     while step < limit:
         minutes = budget_minutes()
         if minutes > cfg.max_minutes:
@@ -206,7 +224,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
             break
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg, minutes)
-        batch = to_torch(train_sampler.sample(cfg.batch_size))
+        batch = to_torch(batches.next())
         model.train()
         pred = model(batch["rotations"], batch["source_mask"], batch["target_static"])
         loss = losses(pred, batch, cfg.rotation_weight)
@@ -236,9 +254,57 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
             best = val["total"]
             save(out / "best.pt", val)
     save(ckpt_path, val)
+    batches.close()
     log(f"done at step {step}; validation {val['total']:.5f}, best {best:.5f}")
     logfile.close()
     return ckpt_path
+
+
+class Prefetcher:
+    """Training batches drawn one ahead on a thread, so numpy's batch making overlaps torch's step.
+
+    ``state`` is the sampler's random state after the last batch handed out: what an uninterrupted run's
+    sampler holds at that point, so a checkpoint of it resumes the same sequence.
+    """
+
+    def __init__(self, sampler: Sampler, batch_size: int):
+        import queue
+        import threading
+
+        self.sampler, self.batch_size = sampler, batch_size
+        self.state = sampler.rng.bit_generator.state
+        self._queue: "queue.Queue" = queue.Queue(maxsize=1)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                item = (self.sampler.sample(self.batch_size), self.sampler.rng.bit_generator.state, None)
+            except Exception as exc:  # handed to the training thread, which raises it
+                item = (None, None, exc)
+            while not self._stop.is_set():
+                try:
+                    self._queue.put(item, timeout=0.2)
+                    break
+                except queue.Full:
+                    continue
+            if item[2] is not None:
+                return
+
+    def next(self) -> Batch:
+        batch, state, exc = self._queue.get()
+        if exc is not None:
+            raise exc
+        self.state = state
+        return batch
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
 
 
 @torch.no_grad()

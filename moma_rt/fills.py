@@ -1,0 +1,188 @@
+"""Heuristic fills of the slots a source does not observe: what a user could write in an afternoon, and what
+the network starts from.
+
+Slot rotations here are canonical and heading-free (``moma_rt.features``), shaped ``(..., T, S, 4)`` with
+any leading batch axes; ``observed`` is ``(..., T, S)`` (or anything that broadcasts to it).
+
+- :func:`temporal_fill`: a slot observed in some frames is slerped between its nearest observed frames
+  before and after (one side only: that frame held). Mocap cleanup: per-frame gaps.
+- :func:`chain_fill`: a slot never observed lies between its parent and the next observed slot down its
+  chain (``spine1`` between ``spine`` and ``spine2``); at a chain's end it takes, relative to its parent
+  slot, the local rotation of its nearest observed ancestor on the same chain (``index3`` from ``index2``:
+  the "nearest-parent" fill); with nothing on its chain it takes ``fallback_local`` (the rest pose,
+  identity, or the training data's mean local rotation of that slot, :func:`mean_local_rotations`).
+- :func:`heuristic_fill`: the two in that order; every slot comes out a unit quaternion.
+
+The network (model v2, ``moma_rt.export.model``) receives this fill for the unobserved tokens and predicts a
+residual rotation on top of it, so an untrained network returns the fill itself.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from . import quat
+from .slots import SlotSet
+
+_DIGITS = re.compile(r"\d+$")
+
+
+def slot_chain(name: str) -> str:
+    """The chain a slot lies on: its name without side and link number (``index2_l`` -> ``index``,
+    ``spine1`` -> ``spine``, ``toe_end_l`` -> ``toe_end``)."""
+    if name.endswith(("_l", "_r")):
+        name = name[:-2]
+    return _DIGITS.sub("", name)
+
+
+def same_chain_as_parent(slots: SlotSet) -> np.ndarray:
+    """Per slot, whether its parent slot lies on the same chain and has a parent of its own (so it has a
+    local rotation to copy). (S,) bool"""
+    out = np.zeros(slots.num_slots, dtype=bool)
+    for s in range(slots.num_slots):
+        p = int(slots.parents[s])
+        if p >= 0 and slots.parents[p] >= 0:
+            out[s] = slot_chain(slots.names[s]) == slot_chain(slots.names[p])
+    return out
+
+
+def temporal_fill(rotations: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unobserved frames of each slot slerped between the nearest observed frames.
+
+    Args:
+        rotations: heading-free canonical slot rotations; only observed entries are read. (..., T, S, 4)
+        observed: (..., T, S) bool.
+
+    Returns:
+        filled (..., T, S, 4) float64 (slots never observed are left as given), and ``seen``: whether each
+        slot is observed in at least one frame. (..., S) bool
+    """
+    q = np.asarray(rotations, dtype=np.float64)
+    obs = np.broadcast_to(np.asarray(observed, dtype=bool), q.shape[:-1])
+    t = q.shape[-3]
+    frames = np.arange(t).reshape((t, 1))
+    prev = np.maximum.accumulate(np.where(obs, frames, -1), axis=-2)
+    nxt = np.flip(np.minimum.accumulate(np.flip(np.where(obs, frames, t), axis=-2), axis=-2), axis=-2)
+    seen = prev[..., -1, :] >= 0
+    prev_ok, next_ok = prev >= 0, nxt < t
+    prev = np.where(prev_ok, prev, nxt)
+    nxt = np.where(next_ok, nxt, prev)
+    prev = np.clip(prev, 0, t - 1)
+    nxt = np.clip(nxt, 0, t - 1)
+    # Only the unobserved entries with an observed frame somewhere are interpolated.
+    gap = ~obs & np.expand_dims(seen, -2)
+    where = np.nonzero(gap)
+    lead, slot = where[:-2], where[-1]
+    a = q[lead + (prev[gap], slot)]
+    b = q[lead + (nxt[gap], slot)]
+    span = np.maximum(nxt[gap] - prev[gap], 1)
+    w = np.clip((where[-2] - prev[gap]) / span, 0.0, 1.0)
+    out = q.copy()
+    out[gap] = quat.slerp(a, b, w[:, None])
+    return out, seen
+
+
+def chain_children(slots: SlotSet, depth: int = 4) -> np.ndarray:
+    """Per slot, the next slots down its chain (the first aim slot that is a direct child, then its own, ...),
+    -1 where the chain ends. (S, depth) int"""
+    out = np.full((slots.num_slots, depth), -1, dtype=np.int64)
+    for s in range(slots.num_slots):
+        cur = s
+        for k in range(depth):
+            aims = slots.aims[cur]
+            if not aims or slots.parents[aims[0]] != cur:
+                break
+            cur = int(aims[0])
+            out[s, k] = cur
+    return out
+
+
+def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
+               fallback_local: np.ndarray | None = None) -> np.ndarray:
+    """Slots not ``seen`` filled from their neighbours on the chain, parents first:
+
+    1. between: a seen slot further down the chain (``spine1`` missing, ``spine2`` seen) puts the slot on
+       the slerp from its parent's rotation to that slot's, at its share of the links between;
+    2. nearest-parent: else the local rotation of the parent, when the parent's own local rotation is data
+       on the same chain (``index3`` copies ``index2``'s bend);
+    3. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
+
+    Args:
+        rotations: slot rotations, valid where ``seen``. (..., T, S, 4)
+        seen: slots with data in every frame (observed, or temporally filled). (..., S) bool
+        fallback_local: local rotation of a slot with nothing on its chain to go by. (S, 4) or None
+
+    Returns:
+        (..., T, S, 4) float64.
+    """
+    q = np.asarray(rotations, dtype=np.float64)
+    lead = q.shape[:-3]
+    out = q.reshape((-1,) + q.shape[-3:]).copy()  # (N, T, S, 4)
+    seen = np.broadcast_to(np.asarray(seen, dtype=bool), lead + q.shape[-2:-1]).reshape(out.shape[0], -1)
+    same = same_chain_as_parent(slots)
+    below = chain_children(slots)
+    # Whether a slot's local rotation is data (seen, or filled from seen slots on its chain).
+    has_data = seen.copy()
+    for s in range(slots.num_slots):
+        p = int(slots.parents[s])
+        rows = np.flatnonzero(~seen[:, s])
+        if p < 0 or rows.size == 0:
+            continue
+        fallback = quat.identity() if fallback_local is None else np.asarray(fallback_local[s], dtype=np.float64)
+        parent = out[rows, :, p]
+        if same[s]:
+            copy = has_data[rows, p]
+            local = quat.mul(quat.conj(out[rows, :, int(slots.parents[p])]), parent)
+            local = np.where(copy[:, None, None], local, fallback)
+        else:
+            copy = np.zeros(rows.size, dtype=bool)
+            local = np.broadcast_to(fallback, parent.shape)
+        filled = quat.mul(parent, local)
+        # The first seen slot down the chain, if every link before it is unseen.
+        found = np.zeros(rows.size, dtype=bool)
+        for k, d in enumerate(below[s]):
+            if d < 0:
+                break
+            hit = np.flatnonzero(~found & seen[rows, d])
+            if hit.size:
+                filled[hit] = quat.slerp(parent[hit], out[rows[hit], :, d], 1.0 / (k + 2))
+            found |= seen[rows, d]
+        has_data[rows, s] = copy | found
+        out[rows, :, s] = filled
+    return out.reshape(q.shape)
+
+
+def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,
+                   fallback_local: np.ndarray | None = None) -> np.ndarray:
+    """Temporal interpolation where a slot is observed in some frame, then the chain fill for the rest.
+    (..., T, S, 4), (..., T, S) or (S,) bool -> (..., T, S, 4) unit quaternions, observed entries unchanged."""
+    q = np.asarray(rotations, dtype=np.float64)
+    obs = np.broadcast_to(np.asarray(observed, dtype=bool), q.shape[:-1])
+    filled, seen = temporal_fill(q, obs)
+    return quat.normalize(chain_fill(filled, seen, slots, fallback_local))
+
+
+def mean_local_rotations(clips, present, slots: SlotSet) -> np.ndarray:
+    """Each slot's mean rotation relative to its parent slot over clips that have both. (S, 4)
+
+    Args:
+        clips: iterable of heading-free canonical slot rotations, each (T, S, 4).
+        present: iterable of the slots each clip has, each (S,) bool.
+    Slots no clip has (and the hips) get the identity.
+    """
+    acc = np.zeros((slots.num_slots, 4))
+    parents = slots.parents
+    child = np.flatnonzero(parents >= 0)
+    for rot, has in zip(clips, present):
+        has = np.asarray(has, dtype=bool)
+        r = np.asarray(rot, dtype=np.float64)
+        local = quat.standardize(quat.mul(quat.conj(r[:, parents[child]]), r[:, child]))
+        both = has[child] & has[parents[child]]
+        acc[child] += np.where(both[:, None], local.sum(axis=0), 0.0)
+    out = quat.identity((slots.num_slots,))
+    norm = np.linalg.norm(acc, axis=-1)
+    ok = norm > 0
+    out[ok] = acc[ok] / norm[ok, None]
+    return out
