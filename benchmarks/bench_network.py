@@ -29,6 +29,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from moma_rt import load_character, load_motion  # noqa: E402
 from moma_rt.canonical import canonical_rig  # noqa: E402
@@ -36,6 +37,7 @@ from moma_rt.features import WindowPlan, network_input  # noqa: E402
 from moma_rt.paths import data_dir  # noqa: E402
 from moma_rt.runtime.network import predict_slot_rotations  # noqa: E402
 from moma_rt.runtime.session import ModelSession, default_threads  # noqa: E402
+from machine import describe, matmul_gflops  # noqa: E402
 
 CLIP = ("motions", "bandai-1", "data", "dataset-1_dance-short_normal_001.bvh")
 TARGET = ("characters", "mixamo", "Xbot.glb")
@@ -199,7 +201,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no checkpoint beside {model_path} (pass --checkpoint C.pt): onnxruntime only, no torch comparison")
 
     # ---- throughput, interleaved ----
+    peak = matmul_gflops()
     print(f"\n[throughput] {load()}")
+    print(f"  {describe(peak)}")
+    flops = info.flops_per_frame
+    if flops is None and torch_model is not None:
+        from moma_rt.export.onnx import flops_per_frame
+        flops = flops_per_frame(torch_model, info.slots)
+    print(f"  network: {flops / 1e6:.1f} MFLOP per output frame at window {info.window}, hop {plan.hop}"
+          if flops else "  network: the model records no flops_per_frame (re-export it)")
 
     def stage(backend):
         return lambda: predict_slot_rotations(backend, slot_rot, src.present, static, keep_observed=False,
@@ -207,8 +217,14 @@ def main(argv: list[str] | None = None) -> int:
     outs = {k: stage(b)() for k, b in backends.items()}
     med = interleaved({k: stage(b) for k, b in backends.items()}, repeats)
     window_frames = len(plan.starts) * plan.length
-    rows = [(k, f"{med[k] * 1e3:.1f}", f"{frames / med[k]:.0f}", f"{window_frames / med[k]:.0f}") for k in med]
-    table(rows, ("backend", "ms / clip", "clip frames/s", "window frames/s"))
+    def share(k):
+        if not flops:
+            return ("n/a", "n/a")
+        achieved = flops * frames / med[k] / 1e9
+        return (f"{achieved:.1f}", f"{100 * achieved / peak:.0f}%")
+    rows = [(k, f"{med[k] * 1e3:.1f}", f"{frames / med[k]:.0f}", f"{window_frames / med[k]:.0f}", *share(k))
+            for k in med]
+    table(rows, ("backend", "ms / clip", "clip frames/s", "window frames/s", "GFLOP/s", "of matmul"))
     if "torch eager" in med:
         print(f"  ratio onnxruntime / torch (frames/s), {threads} threads: {med['torch eager'] / med['onnxruntime']:.2f}x "
               f"(onnxruntime without spinning {med['torch eager'] / med['onnxruntime no spinning']:.2f}x)"

@@ -3,13 +3,15 @@
 | name                   | dtype, shape          | meaning                                                      |
 |------------------------|-----------------------|--------------------------------------------------------------|
 | input  rotations       | float32 [B, W, S, 4]  | source rotations per slot, canonical and heading-free,       |
-|                        |                       | (w, x, y, z); zeros where unobserved                         |
+|                        |                       | (w, x, y, z); where unobserved: contract 1 zeros, contract 2 |
+|                        |                       | the heuristic fill of ``moma_rt.fills`` (mean pose: metadata)|
 | input  source_mask     | float32 [B, W, S]     | 1 where a token is observed                                  |
 | input  target_static   | float32 [B, S, 4]     | target rest offset / height (xyz), presence bit              |
 | output rotations_out   | float32 [B, W, S, 4]  | unit quaternions for every slot                              |
 
 B is dynamic; W is dynamic up to ``window``. Metadata (``metadata_props``, all strings) under the keys
-below; the runtime refuses a model whose ``contract_version`` it does not know.
+below; the runtime refuses a model whose ``contract_version`` it does not know. Contract 2 (model v2) adds
+``moma.mean_local``, the fill's per-slot mean local rotations, and ``moma.flops_per_frame``.
 """
 
 from __future__ import annotations
@@ -20,8 +22,8 @@ from dataclasses import dataclass
 from .errors import ModelError
 from .slots import SlotSet
 
-CONTRACT_VERSION = "1"
-SUPPORTED_CONTRACTS = ("1",)
+CONTRACT_VERSION = "2"
+SUPPORTED_CONTRACTS = ("1", "2")
 
 INPUT_ROTATIONS = "rotations"
 INPUT_SOURCE_MASK = "source_mask"
@@ -39,6 +41,8 @@ KEY_ATTENTION = "moma.attention"    # "full" or "factorized"
 KEY_TRAINING = "moma.training"      # JSON summary: data, clips, characters, split, metrics, licences
 KEY_KEEP_OBSERVED = "moma.keep_observed"  # "1": observed slots keep their input rotation by default
 KEY_FEATURES = "moma.features"      # feature convention: "canonical-heading-free-v1"
+KEY_MEAN_LOCAL = "moma.mean_local"  # contract 2: JSON (S, 4), the fill's mean local rotation per slot
+KEY_FLOPS = "moma.flops_per_frame"  # floating-point operations (2 x multiply-adds) per output frame
 
 FEATURES = "canonical-heading-free-v1"
 REQUIRED_KEYS = (KEY_CONTRACT, KEY_SLOTS, KEY_WINDOW, KEY_FPS, KEY_QUAT_ORDER, KEY_ATTENTION, KEY_FEATURES)
@@ -55,6 +59,18 @@ class ModelInfo:
     attention: str
     keep_observed: bool
     training: dict
+    mean_local: tuple | None = None  # contract 2: (S, 4) nested tuples; None: contract 1 (zeros in)
+    flops_per_frame: float | None = None
+
+    @property
+    def fills_input(self) -> bool:
+        """Whether unobserved tokens carry the heuristic fill (contract 2) rather than zeros."""
+        return self.contract_version != "1"
+
+    def mean_local_array(self):
+        import numpy as np
+
+        return None if self.mean_local is None else np.asarray(self.mean_local, dtype=np.float64)
 
     def to_metadata(self) -> dict[str, str]:
         return {
@@ -67,7 +83,9 @@ class ModelInfo:
             KEY_TRAINING: json.dumps(self.training, separators=(",", ":")),
             KEY_KEEP_OBSERVED: "1" if self.keep_observed else "0",
             KEY_FEATURES: FEATURES,
-        }
+        } | ({KEY_MEAN_LOCAL: json.dumps([[round(float(x), 8) for x in q] for q in self.mean_local])}
+             if self.mean_local is not None else {}) | (
+            {KEY_FLOPS: repr(float(self.flops_per_frame))} if self.flops_per_frame is not None else {})
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], source: str = "model") -> "ModelInfo":
@@ -89,6 +107,16 @@ class ModelInfo:
             window = int(meta[KEY_WINDOW])
             fps = float(meta[KEY_FPS])
             training = json.loads(meta.get(KEY_TRAINING, "{}"))
+            mean_local = None
+            if version != "1":
+                if KEY_MEAN_LOCAL not in meta:
+                    raise ModelError(f"contract {version} model lacks {KEY_MEAN_LOCAL}", path=source)
+                mean_local = tuple(tuple(float(x) for x in q) for q in json.loads(meta[KEY_MEAN_LOCAL]))
+                if len(mean_local) != slots.num_slots or any(len(q) != 4 for q in mean_local):
+                    raise ModelError(f"{KEY_MEAN_LOCAL} is not {slots.num_slots} quaternions", path=source)
+            flops = float(meta[KEY_FLOPS]) if KEY_FLOPS in meta else None
+        except ModelError:
+            raise
         except (ValueError, json.JSONDecodeError) as exc:
             raise ModelError(f"malformed model metadata: {exc}", path=source) from None
         except Exception as exc:  # MappingError from a bad slot list
@@ -96,4 +124,4 @@ class ModelInfo:
         if window < 1 or not fps > 0:
             raise ModelError(f"bad window {window} or fps {fps} in model metadata", path=source)
         return cls(version, slots, window, fps, meta[KEY_ATTENTION], meta.get(KEY_KEEP_OBSERVED, "1") == "1",
-                   training)
+                   training, mean_local, flops)

@@ -253,7 +253,7 @@ def test_quick_run_writes_every_table_and_plot(quick_run):
     out, res = quick_run
     text = (out / "tables.md").read_text()
     for title in ("Table 1/2, isomorphic", "Table 1/2, homeomorphic", "Table 1/2, non-homeomorphic", "P1,",
-                  "Table 4", "Table 5", "Lambda trade-off", "Speed (P4)"):
+                  "Table 4 (per-frame)", "Table 4 (whole-clip)", "Table 5", "Lambda trade-off", "Speed (P4)"):
         assert title in text, title
     for png in ("lambda_tradeoff.png", "collisions_per_frame.png", "contact_sheet.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
@@ -269,7 +269,15 @@ def test_quick_run_numbers_are_finite_and_complete(quick_run):
         assert set(c["rows"]) == set(protocols.ROWS)
         assert all(c["rows"][r][m] is not None for r in protocols.ROWS for m in ("mse", "fie", "sce", "foot_skate"))
     assert {r["masked"] for r in res["p2"]["rows"]} == set(protocols.MASK_COUNTS)
-    assert {r["method"] for r in res["p1"]["rows"]} == {"Copy (missing at rest)", "Nearest-parent fill", "MoMa", "MoMa (network output)"}
+    # Both forms of Table 4, each with every heuristic beside MoMa (interpolation only where frames help).
+    p2_methods = {f: {r["method"] for r in res["p2"]["rows"] if r["form"] == f} for f in protocols.P2_FORMS}
+    heuristics = {"Rest-pose fill", "Mean-pose fill", "Nearest-parent fill", "MoMa's input (heuristic fill)"}
+    moma = {"MoMa (keep observed)", "MoMa (network output)"}
+    assert p2_methods["per-frame"] == heuristics | moma | {"Temporal interpolation"}
+    assert p2_methods["whole-clip"] == heuristics | moma
+    assert {r["method"] for r in res["p1"]["rows"]} == {"Copy (missing at rest)", "Nearest-parent fill", "Mean-pose fill",
+                                                       "MoMa's input (heuristic fill)", "MoMa", "MoMa (network output)"}
+    assert {r["variant"] for r in res["p1"]["rows"]} == set(protocols.P1_VARIANTS)
     speed = res["p4"]
     # Speeds are reported, not judged here (benchmarks/ measures them): present and finite numbers.
     reported = (speed["pipeline_fps"], speed["onnxruntime_fps"], speed["torch"]["fps"], speed["end_to_end"]["seconds"])

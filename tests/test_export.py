@@ -17,13 +17,14 @@ from moma_rt.slots import default_slots  # noqa: E402
 TINY = "tests/data/tiny_config.json"
 
 
-def _inputs(b=2, w=8, s=62, seed=0):
+def _inputs(b=2, w=8, s=62, seed=0, fill=True):
+    """Unit quaternions everywhere (model v2: unobserved tokens carry a fill), or zeros where unobserved."""
     g = torch.Generator().manual_seed(seed)
     q = torch.randn(b, w, s, 4, generator=g)
     q = q / q.norm(dim=-1, keepdim=True)
     mask = (torch.rand(b, w, s, generator=g) > 0.3).float()
     static = torch.randn(b, s, 4, generator=g) * 0.1
-    return q * mask[..., None], mask, static
+    return (q if fill else q * mask[..., None]), mask, static
 
 
 @pytest.mark.parametrize("attention", ["full", "factorized"])
@@ -40,11 +41,24 @@ def test_model_is_deterministic_and_outputs_unit_quaternions(attention):
     assert model(q[:, :3], mask[:, :3], static).shape == (2, 3, 62, 4)
 
 
-def test_masked_tokens_ignore_their_input():
-    model = MaskedPoseAutoencoder(ModelConfig(window=8, d_model=16, layers=1, heads=2)).eval()
-    q, mask, static = _inputs()
+def test_v1_masked_tokens_ignore_their_input():
+    model = MaskedPoseAutoencoder(ModelConfig(window=8, d_model=16, layers=1, heads=2, residual=False)).eval()
+    q, mask, static = _inputs(fill=False)
     garbage = q + (1 - mask)[..., None] * 5.0  # junk where unobserved
     torch.testing.assert_close(model(q, mask, static), model(garbage, mask, static))
+
+
+def test_untrained_residual_model_returns_its_input():
+    """Model v2 starts as the heuristic it is given: no correction until training learns one."""
+    model = MaskedPoseAutoencoder(ModelConfig(window=8, d_model=16, layers=2, heads=2)).eval()
+    q, mask, static = _inputs()
+    out = model(q, mask, static)
+    torch.testing.assert_close(out, q, atol=1e-6, rtol=0)
+    # Any change of its weights makes it a correction on top of the input, still unit quaternions.
+    torch.nn.init.normal_(model.head.weight, std=0.1)
+    out = model(q, mask, static)
+    assert not torch.allclose(out, q, atol=1e-3)
+    torch.testing.assert_close(out.norm(dim=-1), torch.ones(2, 8, 62), atol=1e-5, rtol=0)
 
 
 def test_bad_attention_mode():
@@ -82,6 +96,26 @@ def test_training_resumes_from_its_checkpoint(tiny_run, data):
     assert torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)["step"] == 8
 
 
+def test_an_interrupted_run_gives_the_uninterrupted_model(tiny_run, data, tmp_path):
+    """Stopped at step 3 and resumed to 6, a run ends with the weights of one that ran 6 steps at once."""
+    import shutil
+    from moma_rt.export.train import TrainConfig, train
+    cached, _ = tiny_run
+    runs = {}
+    for name, stops in (("straight", [6]), ("interrupted", [3, 6])):
+        out = tmp_path / name
+        shutil.copytree(cached / "cache", out / "cache")  # the same dataset, not read again
+        for stop in stops:
+            cfg = TrainConfig.load(TINY)
+            train(cfg, out, data, log=lambda *_: None, max_steps=stop)
+        runs[name] = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
+    a, b = runs["straight"], runs["interrupted"]
+    assert a["step"] == b["step"] == 6
+    for key, value in a["model"].items():
+        assert torch.equal(value, b["model"][key]), key
+    assert a["validation"] == b["validation"]
+
+
 def test_export_with_parity_and_metadata(tiny_run, tmp_path):
     import onnxruntime as ort
     from moma_rt.export.onnx import export_onnx
@@ -94,7 +128,11 @@ def test_export_with_parity_and_metadata(tiny_run, tmp_path):
     info = ModelInfo.from_metadata(meta, str(out))
     assert info.window == 8 and info.fps == 30.0 and info.attention == "factorized"
     assert info.slots.names == default_slots().names
-    assert meta[KEY_CONTRACT] == "1" and json.loads(meta[KEY_SLOTS])["version"] == "1"
+    assert meta[KEY_CONTRACT] == "2" and json.loads(meta[KEY_SLOTS])["version"] == "1"
+    # Model v2: the fill's mean pose travels with the model, and its cost per frame is recorded.
+    assert info.fills_input and info.mean_local_array().shape == (62, 4)
+    np.testing.assert_allclose(np.linalg.norm(info.mean_local_array(), axis=-1), 1.0, atol=1e-6)
+    assert info.flops_per_frame > 0 and rep["flops_per_frame"] == pytest.approx(info.flops_per_frame)
     assert info.training["non_commercial"] is True and "bandai" in info.training["licences"]
     # Dynamic batch and window.
     q, mask, static = (t.numpy() for t in _inputs(b=3, w=5))

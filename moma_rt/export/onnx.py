@@ -45,8 +45,10 @@ class ParityError(ModelError):
 
 
 def parity_windows(window: int, slots: SlotSet, count: int = 16, seed: int = 0,
-                   data: Path | None = None) -> tuple[dict[str, np.ndarray], str]:
+                   data: Path | None = None, mean_local: np.ndarray | None = None,
+                   fill: bool = False) -> tuple[dict[str, np.ndarray], str]:
     """Inputs for the parity check: real held-out windows when the data folder exists, else synthetic.
+    ``fill``: unobserved tokens carry the heuristic fill (contract 2), as the runtime gives them.
 
     Returns the feed dict and a word saying which ("real" or "synthetic").
     """
@@ -56,7 +58,7 @@ def parity_windows(window: int, slots: SlotSet, count: int = 16, seed: int = 0,
         from .data import build_dataset
         ds = build_dataset(data or data_dir(), limit_per_group=3, log=lambda *_: None)
         if ds.held_out_clips():
-            b = Sampler(ds, window, MaskConfig(), True, None, seed).sample(count)
+            b = Sampler(ds, window, MaskConfig(), True, None, seed, fill, mean_local).sample(count)
             return {INPUT_ROTATIONS: b.rotations, INPUT_SOURCE_MASK: b.source_mask,
                     INPUT_TARGET_STATIC: b.target_static}, "real"
     q = rng.normal(size=(count, window, slots.num_slots, 4)).astype(np.float32)
@@ -64,7 +66,23 @@ def parity_windows(window: int, slots: SlotSet, count: int = 16, seed: int = 0,
     mask = (rng.random((count, window, slots.num_slots)) > 0.3).astype(np.float32)
     static = np.concatenate([rng.normal(scale=0.1, size=(count, slots.num_slots, 3)),
                              np.ones((count, slots.num_slots, 1))], axis=-1).astype(np.float32)
-    return {INPUT_ROTATIONS: q * mask[..., None], INPUT_SOURCE_MASK: mask, INPUT_TARGET_STATIC: static}, "synthetic"
+    rotations = q if fill else q * mask[..., None]
+    return {INPUT_ROTATIONS: rotations, INPUT_SOURCE_MASK: mask, INPUT_TARGET_STATIC: static}, "synthetic"
+
+
+def flops_per_frame(model, slots: SlotSet, hop: int | None = None) -> float:
+    """Floating-point operations (2 x multiply-adds, as torch's FLOP counter counts them) of the network per
+    output frame at the runtime's window and hop (default: half a window, ``features.WindowPlan``)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    w = model.cfg.window
+    hop = hop or max(1, w // 2)
+    q = torch.zeros(1, w, slots.num_slots, 4)
+    q[..., 0] = 1.0
+    feeds = (q, torch.ones(1, w, slots.num_slots), torch.zeros(1, slots.num_slots, 4))
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(*feeds)
+    return float(counter.get_total_flops()) / hop
 
 
 def export_onnx(checkpoint: str | Path, out: str | Path, *, data: Path | None = None, opset: int = 17,
@@ -85,9 +103,15 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, data: Path | None = 
                 "licences": {g: LICENCES[g] for g, n in ck.get("data_summary", {}).get("frames_by_group", {}).items()
                              if g in LICENCES and n > 0},
                 "non_commercial": "bandai" in ck.get("data_summary", {}).get("frames_by_group", {})}
-    info = ModelInfo(CONTRACT_VERSION, slots, cfg.window, float(ck["config"].get("fps", 30.0)), cfg.attention,
-                     bool(ck.get("keep_observed", True)), training)
-    feeds, kind = parity_windows(cfg.window, slots, data=data)
+    residual = bool(getattr(cfg, "residual", False))
+    mean_local = None
+    if residual:  # a checkpoint without one (made by hand) fills with the rest pose
+        mean_local = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
+    flops = flops_per_frame(model, slots)
+    info = ModelInfo(CONTRACT_VERSION if residual else "1", slots, cfg.window, float(ck["config"].get("fps", 30.0)),
+                     cfg.attention, bool(ck.get("keep_observed", True)), training,
+                     None if mean_local is None else tuple(map(tuple, mean_local.tolist())), flops)
+    feeds, kind = parity_windows(cfg.window, slots, data=data, mean_local=mean_local, fill=residual)
     example = tuple(torch.from_numpy(feeds[k][:2]) for k in INPUT_NAMES)
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.onnx"
@@ -116,14 +140,15 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, data: Path | None = 
             got = sess.run([OUTPUT_ROTATIONS], sub)[0]
             worst = max(worst, float(np.abs(ref - got).max()))
     report = {"max_abs_difference": worst, "parity_inputs": kind, "windows": int(feeds[INPUT_ROTATIONS].shape[0]),
-              "tolerance": tolerance, "bytes": len(data_bytes), "parameters": model.num_parameters()}
+              "tolerance": tolerance, "bytes": len(data_bytes), "parameters": model.num_parameters(),
+              "flops_per_frame": flops, "contract": info.contract_version}
     if not worst <= tolerance:
         raise ParityError(f"onnxruntime differs from torch by {worst:.3g} (> {tolerance:g}) on {kind} windows; "
                           "nothing written", path=out)
     with atomic_path(out) as tmp:
         tmp.write_bytes(data_bytes)
     log(f"wrote {out}: {len(data_bytes) / 1e6:.2f} MB, {model.num_parameters()} parameters, "
-        f"parity max |diff| {worst:.2e} on {report['windows']} {kind} windows")
+        f"{flops / 1e6:.1f} MFLOP per frame, parity max |diff| {worst:.2e} on {report['windows']} {kind} windows")
     return report
 
 

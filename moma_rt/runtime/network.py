@@ -3,6 +3,10 @@
 Windows of the model's W frames overlap by half; their inputs are made ``batch_size`` windows at a time, go
 through onnxruntime and are cross-faded into the output buffer as they come back, so memory holds one batch
 of windows plus the output (and the caller's input), whatever the clip's length.
+
+A contract-2 model (model v2) gets the heuristic fill of ``moma_rt.fills`` in its unobserved tokens: slots
+the source lacks are filled per batch of windows (chain and mean-pose fill, frame by frame); per-frame masks
+are interpolated over the whole clip first, which is one clip-long array more.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ import numpy as np
 
 from .. import features, quat
 from ..features import WindowPlan
+from ..fills import heuristic_fill
 from .session import ModelSession
 
 FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
@@ -44,6 +49,14 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     # The heading per frame is small (T, 4); the heading-free inputs are made per batch of windows, so no
     # clip-long copy of the inputs exists besides the caller's. Same values as features.network_input.
     yaw = features.heading(slot_rotations[:, hips])
+    slots = session.info.slots
+    mean_local = session.info.mean_local_array()
+    clip_fill = None
+    if session.info.fills_input and observed.ndim == 2:
+        # Per-frame gaps are interpolated across the whole clip (a window alone may not see both ends).
+        given = features.remove_heading(slot_rotations, yaw)
+        clip_fill = heuristic_fill(given, observed, slots, mean_local).astype(np.float32)
+        del given
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length
     static = np.broadcast_to(target_static.astype(np.float32), (batch_size, s, 4))
@@ -56,6 +69,11 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         frames = idx.ravel()
         seen = observed if observed.ndim == 1 else observed[frames]
         rot, mask, _ = features.network_input(slot_rotations[frames], seen, hips)
+        if clip_fill is not None:
+            rot = clip_fill[frames]
+        elif session.info.fills_input:
+            # Slots absent for the whole clip: the chain and mean-pose fill, frame by frame.
+            rot = heuristic_fill(rot, mask > 0, slots, mean_local).astype(np.float32)
         out = session.run(rot.reshape(idx.shape + (s, 4)), mask.reshape(idx.shape + (s,)), static[: len(starts)])
         for i, start in enumerate(starts):
             seg = out[i].astype(np.float64)

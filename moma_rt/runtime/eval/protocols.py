@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ... import features, quat
+from ...fills import heuristic_fill
 from ...baseline import ground_offset, retarget_copy, same_rig, scale_root_motion
 from ...canonical import CanonicalRig, canonical_rig
 from ...character import Character
@@ -61,7 +62,18 @@ def _p1_no_fingers(slots, s: int) -> bool:
     return _finger_slot(slots, s) or _p1_distal(slots, s)
 
 
-P1_VARIANTS = {"distal links": _p1_distal, "no fingers": _p1_no_fingers}
+def _p1_spine(slots, s: int) -> bool:
+    """spine1 and spine2 from the middle of the spine (children re-parented to spine)"""
+    return slots.names[s] in ("spine1", "spine2")
+
+
+def _p1_neck(slots, s: int) -> bool:
+    """the neck (the head re-parented to spine2)"""
+    return slots.names[s] == "neck"
+
+
+P1_VARIANTS = {"distal links": _p1_distal, "no fingers": _p1_no_fingers, "spine links": _p1_spine,
+               "neck": _p1_neck}
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -183,6 +195,28 @@ def nearest_parent_fill(slot_rotations: np.ndarray, present: np.ndarray, slots) 
     return out
 
 
+def mean_pose_fill(slot_rotations: np.ndarray, masked: np.ndarray, slots, mean_local: np.ndarray) -> np.ndarray:
+    """Masked slots hold the training data's mean local rotation relative to their parent slot (after the
+    parent's own fill). (T, S, 4), (T, S) bool, (S, 4) -> (T, S, 4)"""
+    out = np.array(slot_rotations, dtype=np.float64, copy=True)
+    for s in range(slots.num_slots):
+        p = int(slots.parents[s])
+        m = masked[:, s]
+        if p >= 0 and np.any(m):
+            out[m, s] = quat.mul(out[m, p], mean_local[s])
+    return out
+
+
+def model_input_fill(slot_rotations: np.ndarray, masked: np.ndarray, slots, mean_local: np.ndarray | None,
+                     hips: int) -> np.ndarray:
+    """What a contract-2 model receives for masked slots (``moma_rt.fills.heuristic_fill``: temporal
+    interpolation, then between / nearest-parent / mean pose along the chain), heading handled as the
+    runtime does. (T, S, 4), (T, S) bool -> (T, S, 4)"""
+    yaw = features.heading(slot_rotations[:, hips])
+    q = features.remove_heading(slot_rotations, yaw)
+    return features.add_heading(heuristic_fill(q, ~masked, slots, mean_local), yaw)
+
+
 def rest_pose_fill(slot_rotations: np.ndarray, masked: np.ndarray, slots) -> np.ndarray:
     """Masked slots hold their canonical rest relative to their parent slot (world rotation = the parent's,
     after the parent's own fill). (T, S, 4), (T, S) bool -> (T, S, 4)"""
@@ -260,6 +294,9 @@ def p1_removed_joints(rig: CanonicalRig, drop_slot) -> list[int]:
 def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> dict:
     """Protocol P1 on each clip with fingers (at least 10 finger slots). See the module docstring."""
     slots = default_slots()
+    mean_local = ctx.retargeter.session.info.mean_local_array()
+    if mean_local is None:
+        mean_local = quat.identity((slots.num_slots,))
     rows: list[dict] = []
     skipped: list[str] = []
     for ref in clips:
@@ -288,6 +325,16 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
                 "Nearest-parent fill": rig.to_motion(
                     nearest_parent_fill(poor_rig.slot_rotations(poor), poor_rig.present, slots),
                     _hips_for(poor, poor_rig, rig), full.fps, full.name),
+                "Mean-pose fill": rig.to_motion(
+                    mean_pose_fill(poor_rig.slot_rotations(poor),
+                                   np.broadcast_to(~poor_rig.present, (poor.num_frames, slots.num_slots)),
+                                   slots, mean_local),
+                    _hips_for(poor, poor_rig, rig), full.fps, full.name),
+                "MoMa's input (heuristic fill)": rig.to_motion(
+                    model_input_fill(poor_rig.slot_rotations(poor),
+                                     np.broadcast_to(~poor_rig.present, (poor.num_frames, slots.num_slots)),
+                                     slots, mean_local, slots.index("hips")),
+                    _hips_for(poor, poor_rig, rig), full.fps, full.name),
                 "MoMa": ctx.retargeter.retarget(poor, character, optimize=False, method="moma",
                                                 source_mapping=oracle).motion,
                 # The other inference choice: every slot from the network, observed ones included.
@@ -312,12 +359,17 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
 
 def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
            counts: tuple[int, ...] = MASK_COUNTS) -> dict:
-    """Protocol P2: masked reconstruction on each clip's own rig, at the model's frame rate."""
+    """Protocol P2 (Table 4): masked reconstruction on each clip's own rig, at the model's frame rate, in two
+    forms: ``per-frame`` (k slots drawn at random in every frame: mocap cleanup) and ``whole-clip`` (k slots
+    absent for the whole clip: a poorer skeleton, where interpolation over time cannot help)."""
     from ..network import predict_slot_rotations
 
     slots = default_slots()
     hips = slots.index("hips")
     session = ctx.retargeter.session
+    mean_local = session.info.mean_local_array()
+    if mean_local is None:  # a contract-1 model has none; the mean-pose row then shows the rest pose
+        mean_local = quat.identity((slots.num_slots,))
     rows: list[dict] = []
     skipped: list[str] = []
     for ref in clips:
@@ -336,25 +388,53 @@ def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
         truth = _positions(rig.to_motion(rot, hips_pos, clip.fps))
         static = features.target_static(rig)
         maskable = np.flatnonzero(rig.present & (np.arange(slots.num_slots) != hips))
-        for k in counts:
-            if maskable.size <= k:
-                skipped.append(f"{ref.key}: {maskable.size} maskable slots, cannot mask {k}")
-                continue
-            seed = [ctx.seed, k, zlib.crc32(ref.key.encode())]
-            masked = random_masks(clip.num_frames, maskable, k, slots.num_slots, seed)
-            observed = rig.present[None] & ~masked
-            net = predict_slot_rotations(session, rot, observed, static, keep_observed=False,
-                                         batch_size=ctx.batch_size)
-            fills = {"Rest-pose fill": rest_pose_fill(rot, masked, slots),
-                     "Temporal interpolation": temporal_fill(rot, masked, hips),
-                     "MoMa (keep observed)": np.where(observed[..., None], rot, net),
-                     "MoMa (network output)": net}
-            for method, r in fills.items():
-                p = _positions(rig.to_motion(r, hips_pos, clip.fps))
-                rows.append({"clip": ref.key, "masked": k, "method": method, "frames": clip.num_frames,
-                             "maskable": int(maskable.size), "mse": _mse(p, truth, rig.height)})
+        for form in P2_FORMS:
+            for k in counts:
+                if maskable.size <= k:
+                    skipped.append(f"{ref.key}: {maskable.size} maskable slots, cannot mask {k}")
+                    continue
+                seed = [ctx.seed, k, zlib.crc32(ref.key.encode())] + ([] if form == "per-frame" else [1])
+                if form == "per-frame":
+                    masked = random_masks(clip.num_frames, maskable, k, slots.num_slots, seed)
+                else:
+                    drop = np.random.default_rng(seed).choice(maskable, size=k, replace=False)
+                    masked = np.zeros((clip.num_frames, slots.num_slots), dtype=bool)
+                    masked[:, drop] = True
+                observed = rig.present[None] & ~masked
+                net_observed = observed if form == "per-frame" else observed[0]
+                net = predict_slot_rotations(session, rot, net_observed, static, keep_observed=False,
+                                             batch_size=ctx.batch_size)
+                fills = {"Rest-pose fill": rest_pose_fill(rot, masked, slots),
+                         "Mean-pose fill": mean_pose_fill(rot, masked, slots, mean_local),
+                         "Nearest-parent fill": _per_frame_nearest_parent(rot, observed, slots)}
+                if form == "per-frame":
+                    fills["Temporal interpolation"] = temporal_fill(rot, masked, hips)
+                fills["MoMa's input (heuristic fill)"] = model_input_fill(rot, masked, slots, mean_local, hips)
+                fills["MoMa (keep observed)"] = np.where(observed[..., None], rot, net)
+                fills["MoMa (network output)"] = net
+                for method, r in fills.items():
+                    p = _positions(rig.to_motion(r, hips_pos, clip.fps))
+                    rows.append({"clip": ref.key, "form": form, "masked": k, "method": method,
+                                 "frames": clip.num_frames, "maskable": int(maskable.size),
+                                 "mse": _mse(p, truth, rig.height)})
         ctx.say(f"p2: {ref.key}: {clip.num_frames} frames, {time.perf_counter() - t0:.1f} s")
-    return {"rows": rows, "skipped": skipped, "counts": list(counts), "seed": ctx.seed}
+    return {"rows": rows, "skipped": skipped, "counts": list(counts), "seed": ctx.seed, "forms": list(P2_FORMS)}
+
+
+P2_FORMS = ("per-frame", "whole-clip")
+
+
+def _per_frame_nearest_parent(slot_rotations: np.ndarray, observed: np.ndarray, slots) -> np.ndarray:
+    """:func:`nearest_parent_fill` frame by frame (each frame its own observed set). (T, S, 4), (T, S) bool"""
+    if np.all(observed == observed[:1]):
+        return nearest_parent_fill(slot_rotations, observed[0], slots)
+    out = np.array(slot_rotations, dtype=np.float64, copy=True)
+    # Frames sharing an observed set are filled together.
+    keys, inverse = np.unique(observed, axis=0, return_inverse=True)
+    for i, key in enumerate(keys):
+        frames = np.flatnonzero(inverse.ravel() == i)
+        out[frames] = nearest_parent_fill(slot_rotations[frames], key, slots)
+    return out
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -109,19 +109,24 @@ def p2_table(results: dict) -> str:
     if not p2:
         return ""
     counts = p2.get("counts", list(MASK_COUNTS))
-    methods = list(dict.fromkeys(r["method"] for r in p2["rows"]))
-    rows = []
-    for m in methods:
-        rows.append([m] + [_mean([r["mse"] for r in p2["rows"] if r["method"] == m and r["masked"] == k])
-                           for k in counts])
-    n = {k: len({r["clip"] for r in p2["rows"] if r["masked"] == k}) for k in counts}
-    text = (f"### Table 4, masked-joint reconstruction MSE\n\n"
-            + table(["Method"] + [f"{k} masked" for k in counts], rows)
-            + f"\n\n_Per frame, k slots (never the hips) are drawn at random (seed {p2['seed']}) and reconstructed "
-              "on the clip's own rig; MSE against the clip through the same forward kinematics. Clips per column: "
-            + ", ".join(f"{k}: {n[k]}" for k in counts) + "._\n")
+    text = ""
+    for form in p2.get("forms", ["per-frame"]):
+        rows_of = [r for r in p2["rows"] if r.get("form", "per-frame") == form]
+        methods = list(dict.fromkeys(r["method"] for r in rows_of))
+        rows = []
+        for m in methods:
+            rows.append([m] + [_mean([r["mse"] for r in rows_of if r["method"] == m and r["masked"] == k])
+                               for k in counts])
+        n = {k: len({r["clip"] for r in rows_of if r["masked"] == k}) for k in counts}
+        how = ("Per frame, k slots (never the hips) are drawn at random" if form == "per-frame" else
+               "k slots (never the hips) are drawn once and absent for the whole clip, as on a poorer skeleton")
+        text += (f"### Table 4 ({form}), masked-joint reconstruction MSE\n\n"
+                 + table(["Method"] + [f"{k} masked" for k in counts], rows)
+                 + f"\n\n_{how} (seed {p2['seed']}) and reconstructed on the clip's own rig; MSE against the "
+                   "clip through the same forward kinematics. Clips per column: "
+                 + ", ".join(f"{k}: {n[k]}" for k in counts) + "._\n\n")
     if p2.get("skipped"):
-        text += "\nSkipped: " + "; ".join(p2["skipped"][:10]) + (" ..." if len(p2["skipped"]) > 10 else "") + "\n"
+        text += "Skipped: " + "; ".join(p2["skipped"][:10]) + (" ..." if len(p2["skipped"]) > 10 else "") + "\n"
     return text
 
 

@@ -1,0 +1,182 @@
+"""The heuristic fills (moma_rt.fills): each is exact on the synthetic cases it should be exact on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from moma_rt import quat
+from moma_rt.fills import (chain_children, chain_fill, heuristic_fill, mean_local_rotations, same_chain_as_parent,
+                           temporal_fill)
+from moma_rt.slots import default_slots
+
+SLOTS = default_slots()
+S = SLOTS.num_slots
+
+
+def idx(name: str) -> int:
+    return SLOTS.index(name)
+
+
+def random_rotations(shape, seed=0, scale=0.6):
+    rng = np.random.default_rng(seed)
+    return quat.from_rotvec(rng.normal(scale=scale, size=tuple(shape) + (3,)))
+
+
+def same_rotation(a, b, atol=1e-9):
+    """Equal as rotations (q and -q alike)."""
+    d = np.abs(np.sum(np.asarray(a) * np.asarray(b), axis=-1))
+    np.testing.assert_allclose(d, 1.0, atol=atol)
+
+
+# --------------------------------------------------------------------------------------------------------
+# temporal_fill
+
+def test_temporal_fill_is_exact_on_a_constant_speed_rotation():
+    """A slot turning at constant angular speed about one axis: the slerp over a gap is the truth."""
+    t = 40
+    angles = np.linspace(0.0, 2.0, t)
+    track = quat.from_axis_angle(np.broadcast_to([0.0, 0.0, 1.0], (t, 3)), angles)
+    rot = np.broadcast_to(quat.identity(), (t, S, 4)).copy()
+    rot[:, idx("lower_arm_l")] = track
+    observed = np.ones((t, S), dtype=bool)
+    observed[5:17, idx("lower_arm_l")] = False
+    observed[30:33, idx("lower_arm_l")] = False
+    filled, seen = temporal_fill(np.where(observed[..., None], rot, 0.0), observed)
+    same_rotation(filled, rot)
+    assert seen.all()
+
+
+def test_temporal_fill_holds_the_nearest_frame_at_the_ends_and_keeps_observed_entries():
+    t = 12
+    rot = random_rotations((t, S))
+    observed = np.ones((t, S), dtype=bool)
+    observed[:4, idx("hand_r")] = False   # before the first observation: held at frame 4
+    observed[9:, idx("hand_r")] = False   # after the last: held at frame 8
+    filled, _ = temporal_fill(rot, observed)
+    same_rotation(filled[:4, idx("hand_r")], np.broadcast_to(rot[4, idx("hand_r")], (4, 4)))
+    same_rotation(filled[9:, idx("hand_r")], np.broadcast_to(rot[8, idx("hand_r")], (3, 4)))
+    np.testing.assert_array_equal(filled[observed], rot[observed])
+
+
+def test_temporal_fill_leaves_never_observed_slots_and_says_so():
+    rot = random_rotations((10, S))
+    observed = np.ones((10, S), dtype=bool)
+    observed[:, idx("tail1")] = False
+    filled, seen = temporal_fill(rot, observed)
+    assert not seen[idx("tail1")] and seen.sum() == S - 1
+    np.testing.assert_array_equal(filled[:, idx("tail1")], rot[:, idx("tail1")])
+
+
+def test_temporal_fill_works_on_batches_like_one_by_one():
+    rot = random_rotations((3, 16, S), seed=2)
+    rng = np.random.default_rng(3)
+    observed = rng.random((3, 16, S)) > 0.4
+    batched, seen = temporal_fill(rot, observed)
+    for b in range(3):
+        one, one_seen = temporal_fill(rot[b], observed[b])
+        np.testing.assert_allclose(batched[b], one, atol=1e-12)
+        np.testing.assert_array_equal(seen[b], one_seen)
+
+
+# --------------------------------------------------------------------------------------------------------
+# chain_fill
+
+def test_chain_structure():
+    below = chain_children(SLOTS)
+    assert [SLOTS.names[c] for c in below[idx("spine")] if c >= 0] == ["spine1", "spine2", "neck", "head"]
+    assert [SLOTS.names[c] for c in below[idx("index1_l")] if c >= 0] == ["index2_l", "index3_l"]
+    same = same_chain_as_parent(SLOTS)
+    assert same[idx("index3_l")] and same[idx("spine1")] and same[idx("tail2")]
+    assert not same[idx("index1_l")] and not same[idx("neck")] and not same[idx("spine")]
+
+
+def test_nearest_parent_copies_the_bend_of_the_last_link_down_a_chain():
+    """index2 and index3 missing: each bends relative to its parent as index1 bends relative to the hand."""
+    t = 5
+    rot = random_rotations((t, S), seed=4)
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("index2_l"), idx("index3_l")]] = False
+    out = chain_fill(rot, seen, SLOTS)
+    local1 = quat.mul(quat.conj(rot[:, idx("hand_l")]), rot[:, idx("index1_l")])
+    same_rotation(out[:, idx("index2_l")], quat.mul(rot[:, idx("index1_l")], local1))
+    same_rotation(out[:, idx("index3_l")], quat.mul(out[:, idx("index2_l")], local1))
+    # Seen slots are untouched.
+    np.testing.assert_array_equal(out[:, seen], rot[:, seen])
+
+
+def test_a_missing_middle_link_lies_between_its_neighbours():
+    """spine1 and spine2 missing, neck seen: they sit at 1/3 and 2/3 of the slerp from spine to neck, which
+    is exact for a spine bending evenly."""
+    t = 4
+    axis = np.broadcast_to([1.0, 0.0, 0.0], (t, 3))
+    bend = np.linspace(0.1, 0.5, t)
+    rot = np.broadcast_to(quat.identity(), (t, S, 4)).copy()
+    for k, name in enumerate(("spine", "spine1", "spine2", "neck")):
+        rot[:, idx(name)] = quat.from_axis_angle(axis, bend * (k + 1))
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("spine1"), idx("spine2")]] = False
+    out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
+    same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
+    same_rotation(out[:, idx("spine2")], rot[:, idx("spine2")])
+
+
+def test_nothing_on_the_chain_falls_back_to_rest_or_to_the_given_mean_pose():
+    t = 3
+    rot = random_rotations((t, S), seed=5)
+    fingers = [i for i, k in enumerate(SLOTS.kinds) if k == "finger"]
+    seen = np.ones(S, dtype=bool)
+    seen[fingers] = False
+    rest = chain_fill(rot, seen, SLOTS)
+    for f in fingers:  # at rest, every finger link turns with the hand
+        same_rotation(rest[:, f], rot[:, idx("hand_l" if f < idx("clavicle_r") else "hand_r")])
+    mean = random_rotations((S,), seed=6, scale=0.3)
+    posed = chain_fill(rot, seen, SLOTS, mean)
+    for f in fingers:
+        same_rotation(posed[:, f], quat.mul(posed[:, SLOTS.parents[f]], mean[f]))
+
+
+def test_heuristic_fill_keeps_observed_entries_and_fills_everything_with_unit_quaternions():
+    rot = random_rotations((2, 20, S), seed=7)
+    rng = np.random.default_rng(8)
+    observed = rng.random((2, 20, S)) > 0.3
+    observed[..., idx("hips")] = True
+    observed[0, :, idx("thumb1_r")] = False  # absent for the whole clip in the first sample only
+    junk = np.where(observed[..., None], rot, 7.0)  # what the unobserved entries hold must not matter
+    out = heuristic_fill(junk, observed, SLOTS)
+    np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(out[observed], rot[observed], atol=1e-12)
+    again = heuristic_fill(np.where(observed[..., None], rot, -3.0), observed, SLOTS)
+    np.testing.assert_allclose(out, again, atol=1e-12)
+
+
+def test_heuristic_fill_takes_a_per_slot_mask_for_the_whole_clip():
+    rot = random_rotations((6, S), seed=9)
+    present = np.ones(S, dtype=bool)
+    present[idx("toe_l")] = False
+    a = heuristic_fill(rot, present, SLOTS)
+    b = heuristic_fill(rot, np.broadcast_to(present, (6, S)), SLOTS)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_mean_local_rotations_recovers_a_constant_pose():
+    """Clips holding one local pose give that pose as the mean; slots no clip has stay at the identity."""
+    local = random_rotations((S,), seed=10, scale=0.4)
+    world = np.zeros((S, 4))
+    for s in range(S):
+        p = SLOTS.parents[s]
+        world[s] = local[s] if p < 0 else quat.mul(world[p], local[s])
+    clip = np.broadcast_to(world, (8, S, 4))
+    present = np.ones(S, dtype=bool)
+    present[idx("tail1"):] = False
+    mean = mean_local_rotations([clip, clip[:3]], [present, present], SLOTS)
+    has = present & (SLOTS.parents >= 0)
+    same_rotation(mean[has], local[has], atol=1e-9)
+    np.testing.assert_allclose(mean[~present], quat.identity((int((~present).sum()),)))
+
+
+@pytest.mark.parametrize("lead", [(), (3,)])
+def test_fills_are_shaped_like_their_input(lead):
+    rot = random_rotations(lead + (7, S))
+    observed = np.ones(lead + (7, S), dtype=bool)
+    assert heuristic_fill(rot, observed, SLOTS).shape == rot.shape
