@@ -6,6 +6,7 @@
 | .glb, .gltf          | Character, Motion (clip)| GLB: character + clip |
 | .npz                 | Motion (lossless)       | Motion             |
 | .txt, .json          | Motion (DeepMimic)      |                    |
+| .fbx                 | Character, Motion (take)| (write GLB instead)|
 
 I/O knows nothing of the network or the optimizer.
 """
@@ -18,8 +19,8 @@ from ..character import Character
 from ..errors import MomaError, UnsupportedFormatError
 from ..motion import Motion
 
-MOTION_EXTENSIONS = (".bvh", ".glb", ".gltf", ".npz", ".txt", ".json")
-CHARACTER_EXTENSIONS = (".glb", ".gltf", ".bvh", ".npz")
+MOTION_EXTENSIONS = (".bvh", ".glb", ".gltf", ".fbx", ".npz", ".txt", ".json")
+CHARACTER_EXTENSIONS = (".glb", ".gltf", ".fbx", ".bvh", ".npz")
 
 
 def _suffix(path: Path) -> str:
@@ -34,7 +35,7 @@ def _check_exists(path: Path) -> None:
 
 
 def load_motion(path: str | Path, clip: str | int | None = None, **options) -> Motion:
-    """Read a clip from BVH, glTF/GLB (``clip`` by name or index, first by default), NPZ or DeepMimic."""
+    """Read a clip from BVH, glTF/GLB or FBX (``clip`` by name or index, first by default), NPZ or DeepMimic."""
     path = Path(path)
     _check_exists(path)
     ext = _suffix(path)
@@ -44,6 +45,9 @@ def load_motion(path: str | Path, clip: str | int | None = None, **options) -> M
     if ext in (".glb", ".gltf"):
         from .gltf import read_gltf_motion
         return read_gltf_motion(path, clip=clip, **options)
+    if ext == ".fbx":
+        from .fbx import read_fbx_motion
+        return read_fbx_motion(path, clip=clip, **options)
     if ext == ".npz":
         from .npz import load_npz_motion
         return load_npz_motion(path)
@@ -55,13 +59,16 @@ def load_motion(path: str | Path, clip: str | int | None = None, **options) -> M
 
 
 def load_character(path: str | Path, **options) -> Character:
-    """Read a character: a skinned glTF/GLB, or a BVH/NPZ skeleton (no mesh, so no shape stage)."""
+    """Read a character: a skinned glTF/GLB or FBX, or a BVH/NPZ skeleton (no mesh, so no shape stage)."""
     path = Path(path)
     _check_exists(path)
     ext = _suffix(path)
     if ext in (".glb", ".gltf"):
         from .gltf import read_gltf_character
         return read_gltf_character(path, **options)
+    if ext == ".fbx":
+        from .fbx import read_fbx_character
+        return read_fbx_character(path, **options)
     if ext in (".bvh", ".npz"):
         m = load_motion(path, **options)
         return Character(m.skeleton, name=path.stem, source_path=str(path))
@@ -79,6 +86,9 @@ def list_clips(path: str | Path) -> list[str]:
     if _suffix(path) in (".glb", ".gltf"):
         from .gltf import list_gltf_clips
         return list_gltf_clips(path)
+    if _suffix(path) == ".fbx":
+        from .fbx import list_fbx_clips
+        return list_fbx_clips(path)
     return [path.stem]
 
 
@@ -101,5 +111,6 @@ def save_motion(motion: Motion, path: str | Path, character: Character | None = 
         from .gltf import write_glb
         write_glb(character, motion, path, **options)
     else:
-        raise UnsupportedFormatError(f"cannot write {ext!r}; use .bvh, .glb or .npz", path=path)
+        hint = " (moma-rt reads FBX but writes GLB: Unreal, Unity and Blender import it)" if ext == ".fbx" else ""
+        raise UnsupportedFormatError(f"cannot write {ext!r}; use .bvh, .glb or .npz{hint}", path=path)
     return path
