@@ -1,6 +1,7 @@
 """``moma-rt``: small tools around the library.
 
     moma-rt map CHARACTER_OR_CLIP [--mapping FILE]   how the joints map onto the super-skeleton
+    moma-rt clips FILE                               the animation clips of a glTF/GLB or FBX file
     moma-rt info [MODEL]                             what a model's metadata says (default: bundled model)
     moma-rt preview RESULT --png out.png [--source CLIP] [--target CHARACTER]   a contact sheet of a result
 """
@@ -17,13 +18,13 @@ from .errors import MomaError
 
 def _map(args) -> int:
     from .canonical import canonical_rig
-    from .io import load_character, load_motion
+    from .io import list_clips, load_character, load_motion
     from .slots import map_skeleton
 
     warnings.simplefilter("ignore", UserWarning)
     path = args.file
     motion = None
-    if path.lower().endswith((".glb", ".gltf")):
+    if path.lower().endswith((".glb", ".gltf")) or (path.lower().endswith(".fbx") and not list_clips(path)):
         skeleton = load_character(path).skeleton
     else:
         motion = load_motion(path)
@@ -35,6 +36,19 @@ def _map(args) -> int:
     print(f"canonical T-pose: height {rig.height:.4g}, leg length {rig.leg_length:.4g} (file units); "
           f"rest pose {'is a standing pose' if rig.rest_plausible else 'is not a standing pose'}, "
           f"roll references from the {rig.reference_source}")
+    return 0
+
+
+def _clips(args) -> int:
+    from .io import list_clips, load_motion
+
+    warnings.simplefilter("ignore", UserWarning)
+    names = list_clips(args.file)
+    print(f"{args.file}: {len(names)} clip(s)")
+    for i, name in enumerate(names):
+        m = load_motion(args.file, clip=i)
+        print(f"  [{i}] {name}: {m.num_frames} frames at {m.fps:g} fps ({m.duration:.2f} s), "
+              f"{m.skeleton.num_joints} joints")
     return 0
 
 
@@ -84,8 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="moma-rt", description="moma-rt tools")
     sub = p.add_subparsers(dest="command", required=True)
     m = sub.add_parser("map", help="print how a rig's joints map onto the super-skeleton")
-    m.add_argument("file", help="a character (GLB/glTF) or a clip (BVH, NPZ, DeepMimic)")
+    m.add_argument("file", help="a character (GLB/glTF, FBX) or a clip (BVH, FBX, NPZ, DeepMimic)")
     m.add_argument("--mapping", default=None, help="override file (JSON or TOML)")
+    c = sub.add_parser("clips", help="list the animation clips (glTF animations, FBX takes) of a file")
+    c.add_argument("file", help="a GLB/glTF or FBX file")
     i = sub.add_parser("info", help="print a model's metadata")
     i.add_argument("model", nargs="?", default=None, help="an .onnx model (default: the bundled one)")
     i.add_argument("--json", action="store_true", help="also print the training summary as JSON")
@@ -102,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--frames", type=_frames, default=4, help="a count (default 4) or indices like 0,10,20")
     args = p.parse_args(argv)
     try:
-        return {"map": _map, "info": _info, "preview": _preview}[args.command](args)
+        return {"map": _map, "clips": _clips, "info": _info, "preview": _preview}[args.command](args)
     except MomaError as exc:
         print(f"moma-rt: {exc}", file=sys.stderr)
         return 1

@@ -29,7 +29,7 @@ from ..errors import MomaError
 from ..io import list_clips
 from ..io.atomic import write_text_atomic
 
-MOTION_SUFFIXES = (".bvh", ".npz", ".glb", ".gltf", ".txt", ".json")
+MOTION_SUFFIXES = (".bvh", ".npz", ".glb", ".gltf", ".fbx", ".txt", ".json")
 FORMATS = ("bvh", "glb", "npz")
 
 
@@ -114,7 +114,7 @@ def plan_jobs(sources: list[str], out: str | Path, fmt: str, shard: tuple[int, i
     seen: dict[str, str] = {}
     for path, root in expand_sources(sources):
         clips: list[str | None] = [None]
-        if path.suffix.lower() in (".glb", ".gltf"):
+        if path.suffix.lower() in (".glb", ".gltf", ".fbx"):
             try:
                 clips = list(list_clips(path))
             except MomaError as exc:
