@@ -79,30 +79,15 @@ def digest(path: str, mode: str, clip=None, fps: float | None = None) -> dict:
     out["parents"] = [-1 if (p := _keep(n.parent)) is None else int(p.typed_id) for n in nodes]
     out["is_bone"] = [_keep(n.bone) is not None for n in nodes]
     out["static_world"] = [_matrix(n.node_to_world) for n in nodes]
-    # Skin clusters: the bones they bind (with bind matrices), per deformer.
+    is_lod_group = [geometry and n.attrib_type == ufbx.ElementType.LOD_GROUP for n in nodes]
+    hidden = _hidden(out["parents"], is_lod_group)
     deformers = _items(scene.skin_deformers)
     deformer_index = {int(d.typed_id): k for k, d in enumerate(deformers)}
-    skins = []
-    for d in deformers:
-        clusters = _items(d.clusters)
-        bones = [_keep(c.bone_node) for c in clusters]
-        skins.append({
-            "name": d.name,
-            "bone": [-1 if b is None else int(b.typed_id) for b in bones],
-            "bind_to_world": [_matrix(c.bind_to_world) for c in clusters],
-            "geometry_to_bone": [_matrix(c.geometry_to_bone) for c in clusters],
-            "vertices": _buffer(d.vertices) if geometry else None,
-            "weights": _buffer(d.weights) if geometry else None,
-        })
-    out["skins"] = skins
-    if mode == "character":
-        lod = ufbx.ElementType.LOD_GROUP
-        out["is_lod_group"] = [n.attrib_type == lod for n in nodes]
-        out["geometry_to_world"] = [_matrix(n.geometry_to_world) for n in nodes]
-        meshes: dict = {}
-        mesh_of = [-1] * len(nodes)
+    meshes: dict = {}
+    mesh_of = [-1] * len(nodes)
+    if geometry:  # meshes first: skin weights are read only for the meshes kept (LOD0 of an LOD group)
         for i, n in enumerate(nodes):
-            m = _keep(n.mesh)
+            m = _keep(n.mesh) if i not in hidden else None
             if m is None:
                 continue
             key = int(m.typed_id)
@@ -115,6 +100,24 @@ def digest(path: str, mode: str, clip=None, fps: float | None = None) -> dict:
                     "skin": deformer_index.get(int(ds[0].typed_id), -1) if ds else -1,
                 }
             mesh_of[i] = key
+    used = {m["skin"] for m in meshes.values()}
+    # Skin clusters: the bones they bind (with bind matrices), per deformer.
+    skins = []
+    for k, d in enumerate(deformers):
+        clusters = _items(d.clusters)
+        bones = [_keep(c.bone_node) for c in clusters]
+        skins.append({
+            "name": d.name,
+            "bone": [-1 if b is None else int(b.typed_id) for b in bones],
+            "bind_to_world": [_matrix(c.bind_to_world) for c in clusters],
+            "geometry_to_bone": [_matrix(c.geometry_to_bone) for c in clusters],
+            "vertices": _buffer(d.vertices) if k in used else None,
+            "weights": _buffer(d.weights) if k in used else None,
+        })
+    out["skins"] = skins
+    if geometry:
+        out["is_lod_group"] = is_lod_group
+        out["geometry_to_world"] = [_matrix(n.geometry_to_world) for n in nodes]
         out["meshes"] = meshes
         out["mesh_of"] = mesh_of
         return out
@@ -152,6 +155,23 @@ def digest(path: str, mode: str, clip=None, fps: float | None = None) -> dict:
             trs.extend(tr.scale)
     out.update(frames=count, wanted=wanted, trs=(trs.tobytes(), "d", (len(wanted), count, 10)))
     return out
+
+
+def _hidden(parents: list[int], is_lod_group: list[bool]) -> set[int]:
+    """Nodes below the second and later levels (children) of every LOD group node."""
+    roots: set[int] = set()
+    for g, lod in enumerate(is_lod_group):
+        if lod:
+            roots.update([i for i, p in enumerate(parents) if p == g][1:])
+    hidden = set()
+    for i in range(len(parents)):
+        a = i
+        while a >= 0:
+            if a in roots:
+                hidden.add(i)
+                break
+            a = parents[a]
+    return hidden
 
 
 def _wanted(parents: list[int], is_bone: list[bool], skins: list) -> list[int]:
