@@ -252,7 +252,7 @@ def test_map_on_a_clip_and_on_a_missing_file(tmp_path, capsys):
 def test_info_prints_the_models_metadata(tiny_model, tmp_path, capsys, monkeypatch):
     assert moma_rt_main(["info", str(tiny_model)]) == 0
     out = capsys.readouterr().out
-    assert "contract 1, slots v1 (62), window 8, 30 fps, attention factorized" in out
+    assert "contract 2, slots v1 (62), window 8, 30 fps, attention factorized" in out
     assert "trained 4 steps" in out and "non-commercial use only" in out
     monkeypatch.setenv("MOMA_MODEL", str(tmp_path / "absent.onnx"))
     assert moma_rt_main(["info"]) == 1

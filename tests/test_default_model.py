@@ -62,7 +62,7 @@ def test_checkout_finds_the_default_model(default_model, monkeypatch):
     found = default_model_path()
     assert found.is_file() and found.samefile(default_model)
     s = ModelSession(threads=1)
-    assert s.info.contract_version == "1" and s.info.slots.num_slots > 0
+    assert s.info.contract_version == "2" and s.info.slots.num_slots > 0  # model v2 ships
     proc = run([sys.executable, "-m", "moma_rt.cli", "info"], env={"MOMA_MODEL": ""})
     assert proc.returncode == 0, proc.stderr
     assert str(found) in proc.stdout or str(default_model) in proc.stdout

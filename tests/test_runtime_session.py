@@ -23,7 +23,8 @@ def test_metadata_is_read(tiny_model):
     s = ModelSession(tiny_model, threads=1)
     info = s.info
     slots = default_slots()
-    assert info.contract_version == "1"
+    assert info.contract_version == "2" and info.fills_input  # model v2: the heuristic fill goes in
+    assert info.mean_local_array().shape == (slots.num_slots, 4) and info.flops_per_frame > 0
     assert info.slots.names == slots.names and np.array_equal(info.slots.parents, slots.parents)
     assert (s.window, s.fps, info.attention) == (8, 30.0, "factorized")  # tests/data/tiny_config.json
     assert info.keep_observed is True
