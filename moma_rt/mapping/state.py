@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import MappingError
+from ..quat import rotate as _rotate
 from ..skeleton import Skeleton
 from .names import RANK_DEFORM, parse_name
 from .slotset import SlotSet
@@ -120,9 +121,17 @@ class MapperState:
             return
         lateral /= np.linalg.norm(lateral)
         fwd = np.zeros(3)
+        ends = np.asarray(self.sk.end_site_parents)
         for k in legs:
             chain = self._single_chain(k)
-            if len(chain) >= 2:
+            # Toes (joints or end sites) lie ahead of the last joint of the leg; else the last bone.
+            last = chain[-1]
+            tips = [self.rest_pos[c] for c in self.subtree(last) if c != last]
+            tips += [self.rest_pos[last] + _rotate(self.sk.rest_pose[0][last], o)
+                     for o in np.asarray(self.sk.end_site_offsets)[ends == last]] if len(ends) else []
+            if tips:
+                fwd += np.mean(tips, axis=0) - self.rest_pos[last]
+            elif len(chain) >= 2:
                 fwd += self.rest_pos[chain[-1]] - self.rest_pos[chain[-2]]
         fwd[1] = 0.0
         fwd -= np.dot(fwd, lateral) * lateral

@@ -17,14 +17,10 @@ class StructureRules:
         if hips < 0:
             # No hips name (DeepMimic's "root", girl's "Root"): where the two legs meet.
             legs = [self.joint_of(f"upper_leg_{s}") for s in ("l", "r")]
-            if all(j >= 0 for j in legs):
-                hips = self.lca(legs)
-                if self.slot_of[hips] < 0 and not self.locked[hips]:
-                    self.slot_of[hips] = self.slots.index("hips")
-                    self.reason[hips] = "structure"
-                else:
-                    return
-            else:
+            if not all(j >= 0 for j in legs):
+                return
+            hips = self.lca(legs)
+            if not self.assign(hips, "hips", "structure: where the thighs meet"):
                 return
         arm_joints = {s: [self.joint_of(f"{c}_{s}") for c in ("clavicle", "upper_arm", "lower_arm", "hand")]
                       for s in ("l", "r")}
@@ -43,44 +39,53 @@ class StructureRules:
         elif head >= 0:
             chest = int(self.sk.parents[head])
         if chest >= 0 and chest != hips and self.is_ancestor(hips, chest):
-            self.assign(chest, "spine2", "structure")
+            self.assign(chest, "spine2", "structure: the chest, where the arms branch")
             between = [j for j in self.path(hips, chest) if not self.locked[j] and self.cat[j] != "ignore"]
             for j, slot in zip(between, ("spine", "spine1")):
-                self.assign(j, slot, "structure")
-            # Above the chest toward the head: the first is the neck, the top the head.
+                self.assign(j, slot, "structure: spine chain from the hips to the chest")
             if head < 0:
                 up = [k for k in self.sk.children[chest] if k not in tops and self.cat[k] != "ignore"
                       and not self.locked[k]]
                 if up:
-                    j = max(up, key=lambda k: len(self.subtree(k)))
-                    chain = [j]
-                    while True:
-                        kids = [k for k in self.sk.children[chain[-1]] if self.cat[k] != "ignore"]
-                        if len(kids) != 1:
-                            break
-                        chain.append(kids[0])
-                    if len(chain) >= 2:
-                        self.assign(chain[0], "neck", "structure")
-                        self.assign(chain[1], "head", "structure")
-                        if len(chain) >= 3:
-                            self.assign(chain[2], "head_end", "structure")
-                    else:
-                        self.assign(chain[0], "head", "structure")
+                    self._neck_and_head(max(up, key=lambda k: len(self.subtree(k))), "structure")
                 head = self.joint_of("head")
             if head >= 0 and self.is_ancestor(chest, head):
                 necks = [j for j in self.path(chest, head) if not self.locked[j]]
                 if necks:
-                    self.assign(necks[0], "neck", "structure")
+                    self.assign(necks[0], "neck", "structure: first joint from the chest to the head")
         if head >= 0 and self.joint_of("head_end") < 0:
             kids = [k for k in self.sk.children[head] if self.slot_of[k] < 0 and not self.sk.children[k]
                     and self.cat[k] in (None, "head_end")]
             central = [k for k in kids if abs(self.rest_pos[k, 0] - self.rest_pos[head, 0]) < 0.02 * self.size]
             if len(central) == 1:
-                self.assign(central[0], "head_end", "structure")
+                self.assign(central[0], "head_end", "structure: the leaf above the head")
         # Limb chains whose names gave only part of them (e.g. numbered legs): fill by position in chain.
         for s in ("l", "r"):
             self._fill_chain(s, ("clavicle", "upper_arm", "lower_arm", "hand"))
             self._fill_chain(s, ("upper_leg", "lower_leg", "foot", "toe", "toe_end"))
+
+    def _neck_and_head(self, j: int, rule: str) -> None:
+        """The chain above the chest, from ``j``: the head ends it, the neck starts it.
+
+        A leaf a head's length above its parent with no end site is the head's tip (glTF's HeadTop_End),
+        so the head is the joint below it; short segments (Rigify's spine.004-.006) are neck and head.
+        """
+        chain = [j]
+        while True:
+            kids = [k for k in self.sk.children[chain[-1]] if self.cat[k] != "ignore" and not self.locked[k]]
+            if len(kids) != 1:
+                break
+            chain.append(kids[0])
+        head = len(chain) - 1
+        last = chain[-1]
+        has_end_site = bool(np.any(np.asarray(self.sk.end_site_parents) == last))
+        if head >= 1 and not self.sk.children[last] and not has_end_site and \
+                np.linalg.norm(self.rest_pos[last] - self.rest_pos[chain[-2]]) > 0.07 * self.size:
+            self.assign(last, "head_end", f"{rule}: tip above the head")
+            head -= 1
+        self.assign(chain[head], "head", f"{rule}: the head ends the spine")
+        if head >= 1:
+            self.assign(chain[0], "neck", f"{rule}: first joint from the chest to the head")
 
     def _fill_chain(self, side: str, order: tuple[str, ...]) -> None:
         """Fill gaps in a limb chain between two mapped joints with the unmapped joints between them."""
@@ -91,7 +96,7 @@ class StructureRules:
                 continue
             between = [j for j in self.path(j0, j1) if self.slot_of[j] < 0 and not self.locked[j]]
             for j, c in zip(between, order[k0 + 1:k1]):
-                self.assign(j, f"{c}_{side}", "structure")
+                self.assign(j, f"{c}_{side}", "structure: between named joints of the limb")
         # A leaf directly below the last mapped leg/arm joint continues the chain (Toe_End, finger tips).
         if known and order[0] == "upper_leg":
             k, j = known[-1]
@@ -99,10 +104,15 @@ class StructureRules:
                 kids = [c for c in self.sk.children[j] if self.slot_of[c] < 0 and not self.locked[c]
                         and self.cat[c] in (None, "toe", "toe_end", "leg")]
                 if len(kids) == 1:
-                    self.assign(kids[0], f"{order[k + 1]}_{side}", "structure")
+                    self.assign(kids[0], f"{order[k + 1]}_{side}", "structure: next joint down the leg")
 
     def by_topology(self) -> None:
-        """For rigs without usable names: find hips, legs, spine, arms and head from the tree and rest pose."""
+        """For rigs without usable names: the hips, legs, spine, arms and head from the tree and rest pose.
+
+        Legs are the chains from the hips downward, arms the chains sideways from the top of the spine; in
+        each limb the two longest consecutive bones are thigh and shin (upper and lower arm), so a pelvis
+        link before the thigh or a clavicle before the upper arm is told apart by length.
+        """
         mapped_body = sum(1 for s in self.slot_of if s >= 0)
         if mapped_body >= 8:
             return
@@ -110,19 +120,6 @@ class StructureRules:
         up = self.rest_pos[:, 1]
         nsub = self.sk.ancestor_matrix.sum(axis=1)
         hips = self.joint_of("hips")
-        if hips < 0:
-            # The first joint (from the root) with at least three children subtrees: two legs and a spine.
-            for j in range(sk.num_joints):
-                kids = [k for k in sk.children[j] if self.cat[k] != "ignore"]
-                if len(kids) >= 3:
-                    hips = j
-                    break
-            if hips < 0:
-                return
-            self.assign(hips, "hips", "topology")
-        kids = [k for k in sk.children[hips] if self.cat[k] != "ignore" and not self.locked[k]]
-        if not kids:
-            return
 
         def lowest(k):
             return float(up[self.subtree(k)].min())
@@ -130,8 +127,31 @@ class StructureRules:
         def highest(k):
             return float(up[self.subtree(k)].max())
 
+        if hips < 0:
+            # The first joint (from the root) where two chains go down and one up: two legs and a spine
+            # (leaf IK targets beside the feet are no legs); else the first with three child subtrees.
+            def splits(j):
+                kids = [k for k in sk.children[j] if self.cat[k] != "ignore"]
+                down = [k for k in kids if nsub[k] >= 2 and lowest(k) < up[j] - 0.15 * self.size]
+                return len(down) >= 2 and any(highest(k) > up[j] + 0.1 * self.size for k in kids if k not in down)
+
+            cands = [j for j in range(sk.num_joints) if splits(j)] or \
+                [j for j in range(sk.num_joints) if len([k for k in sk.children[j] if self.cat[k] != "ignore"]) >= 3]
+            if not cands or not self.assign(cands[0], "hips", "topology: where the legs and the spine split"):
+                return
+            hips = cands[0]
+        kids = [k for k in sk.children[hips] if self.cat[k] != "ignore" and not self.locked[k]]
+        if not kids:
+            return
+
         spine_root = max(kids, key=lambda k: (highest(k), nsub[k]))
         legs = [k for k in kids if k != spine_root and lowest(k) < up[hips] - 0.1 * self.size]
+        if len(legs) > 2:
+            floor = min(lowest(k) for k in legs)
+            legs = [k for k in legs if lowest(k) < floor + 0.05 * self.size]
+        if len(legs) > 2:
+            raise MappingError("ambiguous legs: more than two chains go down from the hips "
+                               f"({', '.join(repr(sk.names[k]) for k in legs)}); give a mapping file")
         if not any(self.side[k] for k in legs):
             self.detect_left(hips, legs)
         for k in legs:
@@ -139,8 +159,9 @@ class StructureRules:
             if side is None:
                 continue
             chain = self._single_chain(k)
-            for j, c in zip(chain, ("upper_leg", "lower_leg", "foot", "toe", "toe_end")):
-                self.assign(j, f"{c}_{side}", "topology")
+            i = self._longest_pair(chain)
+            for j, c in zip(chain[i:], ("upper_leg", "lower_leg", "foot", "toe", "toe_end")):
+                self.assign(j, f"{c}_{side}", "topology: leg chain down from the hips")
         # Up the spine to the first joint with arms: at least two side branches.
         j = spine_root
         chain = []
@@ -154,37 +175,43 @@ class StructureRules:
                 return
             j = max(ks, key=lambda k: nsub[k])
         chest = chain[-1]
-        self.assign(chest, "spine2", "topology")
+        self.assign(chest, "spine2", "topology: the chest, where the arms branch")
         for jj, slot in zip(chain[:-1], ("spine", "spine1")):
-            self.assign(jj, slot, "topology")
+            self.assign(jj, slot, "topology: spine chain up from the hips")
         ks = [k for k in sk.children[chest] if self.cat[k] != "ignore"]
         arms = [k for k in ks if self.side_of(k, hips) is not None]
         centre = [k for k in ks if k not in arms]
         for k in arms:
             side = self.side_of(k, hips)
             chain_a = self._single_chain(k)
-            names = ("clavicle", "upper_arm", "lower_arm", "hand") if len(chain_a) >= 4 else \
-                ("upper_arm", "lower_arm", "hand")
-            for jj, c in zip(chain_a, names):
-                self.assign(jj, f"{c}_{side}", "topology")
+            # The upper arm is the first joint out from the body's midline; a clavicle starts on it.
+            lateral = [abs(float(np.dot(self.rest_pos[c] - self.rest_pos[chest], self.left))) for c in chain_a]
+            i = next((n for n, d in enumerate(lateral) if d > 0.05 * self.size), 0)
+            i = min(i, max(len(chain_a) - 2, 0))
+            if i >= 1:
+                self.assign(chain_a[i - 1], f"clavicle_{side}", "topology: arm chain, the joint before the upper arm")
+            for jj, c in zip(chain_a[i:], ("upper_arm", "lower_arm", "hand")):
+                self.assign(jj, f"{c}_{side}", "topology: arm chain sideways from the chest")
         if centre:
-            chain_h = self._single_chain(max(centre, key=lambda k: highest(k)))
-            names = ("neck", "head", "head_end") if len(chain_h) >= 2 else ("head",)
-            for jj, c in zip(chain_h, names):
-                self.assign(jj, c, "topology")
+            self._neck_and_head(max(centre, key=lambda k: highest(k)), "topology")
+
+    def _longest_pair(self, chain: list[int]) -> int:
+        """Index in a limb chain of the joint that starts its two longest consecutive bones (upper arm and
+        forearm after a clavicle, thigh and shin after a pelvis link)."""
+        if len(chain) < 3:
+            return 0
+        p = self.rest_pos[chain]
+        bones = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        return int(np.argmax(bones[:-1] + bones[1:]))
 
     def _single_chain(self, j: int) -> list[int]:
-        """``j`` and its descendants while each has one child (the larger subtree at a branch)."""
+        """``j`` and its descendants while each has one child (a hand or foot with several digits ends it)."""
         chain = [j]
-        nsub = self.sk.ancestor_matrix.sum(axis=1)
         while True:
             ks = [k for k in self.sk.children[chain[-1]] if self.cat[k] != "ignore"]
-            if not ks:
+            if len(ks) != 1:
                 return chain
-            if len(ks) > 1:
-                # A hand or foot with several digits ends the limb chain.
-                return chain
-            chain.append(ks[0] if len(ks) == 1 else max(ks, key=lambda k: nsub[k]))
+            chain.append(ks[0])
 
     def resolve_conflicts(self) -> None:
         """Drop mappings that contradict the slot tree: a slot's joint must lie below its parent slot's
