@@ -279,7 +279,7 @@ def _positions_from_world(sk: Skeleton, world: np.ndarray, root: np.ndarray, tra
 
 
 def canonical_rig(skeleton: Skeleton, mapping: SlotMapping | None = None, motion: Motion | None = None,
-                  overrides=None) -> CanonicalRig:
+                  overrides=None, deform_joints=None) -> CanonicalRig:
     """Build the canonical T-pose of a rig.
 
     Args:
@@ -288,8 +288,9 @@ def canonical_rig(skeleton: Skeleton, mapping: SlotMapping | None = None, motion
         motion: a clip on this rig; used for the roll references only when the rest pose is not a
             standing pose (then required for a good result; without it the rest pose is trusted).
         overrides: user mapping override, passed to :func:`map_skeleton` when ``mapping`` is None.
+        deform_joints: the joints carrying skin weights (a Character's), passed on the same way.
     """
-    mapping = mapping or map_skeleton(skeleton, overrides=overrides)
+    mapping = mapping or map_skeleton(skeleton, overrides=overrides, deform_joints=deform_joints)
     if mapping.skeleton is not skeleton and mapping.skeleton.names != skeleton.names:
         raise MappingError("the mapping was made for another skeleton")
     builder = _Builder(skeleton, mapping)
@@ -395,14 +396,23 @@ class _Builder:
                     v = np.cross(self.p0[kb] - self.p0[ka], self.p0[kc] - self.p0[kb])
                     if np.linalg.norm(v) < 0.05 * np.linalg.norm(self.p0[kb] - self.p0[ka]) * \
                             np.linalg.norm(self.p0[kc] - self.p0[kb]) + 1e-12:
-                        # A straight limb has no bend plane: trust the rest pose's roll.
-                        v = quat.rotate(quat.conj(self.facing), canon)
+                        # A straight limb has no bend plane: trust the rest pose's roll, carried along
+                        # with the limb's swing from its canonical direction (an A-pose arm hangs down).
+                        v = self._rest_roll(ref[1], ref[2], canon)
                 else:
                     wr, wp = world
                     v = self._calibrate(j, wr, np.cross(wp[:, kb] - wp[:, ka], wp[:, kc] - wp[:, kb]))
             if v is not None and np.linalg.norm(v) > 1e-9:
                 return v, canon
         return None
+
+    def _rest_roll(self, sa: int, sb: int, canon: np.ndarray) -> np.ndarray:
+        """The canonical hinge axis ``canon`` as a straight rest limb holds it: turned back through the yaw
+        and the shortest swing from the limb's canonical direction (slot ``sa`` to ``sb``) to its rest
+        direction; no swing in a T-pose, an A-pose arm's swing down."""
+        d = self.p0[self.sj[sb]] - self.p0[self.sj[sa]]
+        swing = quat.between(quat.rotate(self.facing, d), self.P[sb] - self.P[sa])
+        return quat.rotate(quat.conj(self.facing), quat.rotate(quat.conj(swing), canon))
 
     def _calibrate(self, j: int, wr: np.ndarray, v: np.ndarray) -> np.ndarray | None:
         """A world reference vector seen from joint ``j`` averaged over frames, back in rest world coords.

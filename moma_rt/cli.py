@@ -22,14 +22,22 @@ def _map(args) -> int:
 
     warnings.simplefilter("ignore", UserWarning)
     path = args.file
-    motion = None
-    if path.lower().endswith((".glb", ".gltf")):
-        skeleton = load_character(path).skeleton
+    motion = character = None
+    if path.lower().endswith((".glb", ".gltf", ".fbx")):
+        try:
+            character = load_character(path)
+        except MomaError:
+            if not path.lower().endswith(".fbx"):  # an FBX of animation only is a clip
+                raise
+    if character is not None:
+        skeleton = character.skeleton
     else:
         motion = load_motion(path)
         skeleton = motion.skeleton
-    mapping = map_skeleton(skeleton, overrides=args.mapping)
-    print(f"{path}: {skeleton.num_joints} joints")
+    # A skinned character's weighted joints win over control chains of the same names.
+    deform = character if character is not None and character.has_mesh else None
+    mapping = map_skeleton(skeleton, overrides=args.mapping, deform_joints=deform)
+    print(f"{path}: {skeleton.num_joints} joints" + (", skinned: deform bones preferred" if deform else ""))
     print(mapping.report())
     rig = canonical_rig(skeleton, mapping, motion=motion)
     print(f"canonical T-pose: height {rig.height:.4g}, leg length {rig.leg_length:.4g} (file units); "

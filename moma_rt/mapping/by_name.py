@@ -30,6 +30,8 @@ class NameRules:
             self.reason[j] = "override"
             self.locked[j] = True
         self.blocked = {self.slots.index(k) for k in (blocked or {})}
+        # A nulled joint still stands where its slot is, for the chain rules below it.
+        self.null_slot = {self.sk.index(v): self.slots.index(k) for k, v in (blocked or {}).items()}
 
     def _take(self, cands: list[int], cat: str, side: str | None, slot: str) -> None:
         j, how = self.pick(cands, cat, side)
@@ -114,7 +116,7 @@ class NameRules:
             # First free slot after the nearest mapped leg ancestor.
             start = 0
             for a in self.ancestors(j):
-                s = self.slot_of[a]
+                s = self.slot_of[a] if self.slot_of[a] >= 0 else self.null_slot.get(a, -1)
                 if s >= 0 and self.slots.names[s].rsplit("_", 1)[0] in order and self.slots.names[s].endswith(side):
                     start = order.index(self.slots.names[s].rsplit("_", 1)[0]) + 1
                     break

@@ -26,6 +26,7 @@ class MapperState:
         self.reason = ["no slot for this name"] * skeleton.num_joints
         self.locked = [False] * skeleton.num_joints
         self.blocked: set[int] = set()  # slots a null override leaves empty
+        self.null_slot: dict[int, int] = {}  # nulled joint -> the slot left empty
         self.names = [parse_name(n) for n in skeleton.names]
         self.parsed = [(p.raw, p.base, p.side, p.number) for p in self.names]
         self.cat = [p.category for p in self.names]
@@ -153,7 +154,7 @@ class MapperState:
         Candidates along one chain (Wizard's Fist > Fist1 > Fist2, SMPL's wrist > hand) resolve to the
         one nearest the root. Separate chains are told apart by rank: a joint carrying skin weights beats
         a control duplicate, a plain name an FK/ORG one. Chains still tied, for a key category, raise a
-        MappingError that names them, unless they share one pivot (Quaternius' three palm bones).
+        MappingError that names them, unless they are siblings on one pivot (Quaternius' three palms).
         """
         if not cands:
             return -1, ""
@@ -170,7 +171,8 @@ class MapperState:
             roots = kept
         if len(roots) > 1 and category in KEY_CATEGORIES:
             pivots = self.rest_pos[roots]
-            if np.ptp(pivots, axis=0).max() > 1e-3 * self.size:
+            siblings = len({int(self.sk.parents[r]) for r in roots}) == 1
+            if not siblings or np.ptp(pivots, axis=0).max() > 1e-3 * self.size:
                 slot = f"{category}_{side}" if side else category
                 raise MappingError(f"ambiguous mapping for slot {slot!r}: candidates "
                                    f"{', '.join(repr(self.sk.names[r]) for r in roots)}; give a mapping file "

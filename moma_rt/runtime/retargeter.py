@@ -45,10 +45,11 @@ class RetargetResult:
         return save_motion(self.motion, path, character=self.character)
 
 
-def _mapping(skeleton, mapping) -> SlotMapping | None:
+def _mapping(skeleton, mapping, character: Character | None = None) -> SlotMapping | None:
     if mapping is None or isinstance(mapping, SlotMapping):
         return mapping
-    return map_skeleton(skeleton, overrides=mapping)
+    return map_skeleton(skeleton, overrides=mapping, deform_joints=character if character is not None and
+                        character.has_mesh else None)
 
 
 def joint_groups(rig: CanonicalRig) -> np.ndarray:
@@ -145,7 +146,7 @@ class Retargeter:
 
         t1 = time.perf_counter()
         src_map = _mapping(motion.skeleton, source_mapping)
-        tgt_map = _mapping(character.skeleton, mapping)
+        tgt_map = _mapping(character.skeleton, mapping, character)
         src_rig = canonical_rig(motion.skeleton, src_map, motion=motion)
         tgt_rig = self._rig_of_target(character, tgt_map)
         missing = [s for s in KEY_SLOTS if not tgt_rig.present[tgt_rig.slots.index(s)]]
@@ -245,7 +246,8 @@ class Retargeter:
         if mapping is not None:
             return canonical_rig(character.skeleton, mapping)
         if self._target_rig is None or self._target_rig[0] is not character:
-            self._target_rig = (character, canonical_rig(character.skeleton))
+            deform = character if character.has_mesh else None  # skinned joints win over control chains
+            self._target_rig = (character, canonical_rig(character.skeleton, deform_joints=deform))
         return self._target_rig[1]
 
     def collision_model(self, character: Character, rig: CanonicalRig):
