@@ -140,7 +140,8 @@ class StructureRules:
             if not cands or not self.assign(cands[0], "hips", "topology: where the legs and the spine split"):
                 return
             hips = cands[0]
-        kids = [k for k in sk.children[hips] if self.cat[k] != "ignore" and not self.locked[k]]
+        # Locked joints (a null override) still shape the tree: a nulled thigh's leg is still a leg.
+        kids = [k for k in sk.children[hips] if self.cat[k] != "ignore"]
         if not kids:
             return
 
