@@ -238,7 +238,7 @@ def test_map_prints_coverage_for_a_real_character(capsys):
     out = capsys.readouterr().out
     assert f"{real_path(*XBOT)}: 67 joints" in out
     assert re.search(r"^coverage: 5\d/67 joints mapped \(\d+%\), \d+/62 slots filled$", out, re.M)
-    assert re.search(r"^mixamorig:LeftUpLeg\s+upper_leg_l\s+name$", out, re.M)
+    assert re.search(r"^mixamorig:LeftUpLeg\s+upper_leg_l\s+name \(alias 'upleg'\)$", out, re.M)
     assert "body slots not filled (0)" in out and "canonical T-pose: height" in out
 
 
