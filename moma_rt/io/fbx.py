@@ -58,6 +58,7 @@ from ..character import Character
 from ..errors import (ClipNotFoundError, InvalidDataError, MissingSkinError, MomaError, OptionalDependencyError,
                       ParseError, UnsupportedFormatError)
 from ..motion import Motion
+from .meshes import merge_skinned_parts
 from ..skeleton import Skeleton
 from .gltf import continuous_quaternions, local_from_world, skeleton_scale
 from .gltf_doc import rigid, trs_matrix
@@ -420,19 +421,7 @@ def _read_mesh(d: dict, rig: _Rig):
     if dead_total:
         warnings.warn(f"{dead_total} skinned vertices have no weight; bound rigidly to the mesh's joint",
                       stacklevel=3)
-    if not parts:
-        return None
-    k = max(p[2].shape[1] for p in parts)
-    verts, faces, joints, weights, base = [], [], [], [], 0
-    for v, f, sj, sw in parts:
-        pad = k - sj.shape[1]
-        verts.append(v)
-        faces.append(f + base)
-        joints.append(np.pad(sj, ((0, 0), (0, pad)), mode="edge") if pad else sj)
-        weights.append(np.pad(sw, ((0, 0), (0, pad))) if pad else sw)
-        base += len(v)
-    return (np.concatenate(verts), np.concatenate(faces).reshape(-1, 3), np.concatenate(joints),
-            np.concatenate(weights))
+    return merge_skinned_parts(parts)
 
 
 def _follow(rig: _Rig, j: int) -> np.ndarray:

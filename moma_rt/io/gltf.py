@@ -36,6 +36,7 @@ from ..errors import ClipNotFoundError, InvalidDataError, MissingSkinError, Moma
 from ..motion import Motion
 from ..skeleton import Skeleton
 from .gltf_doc import GltfDoc, get, is_int, rigid, rigid_inverse, trs_matrix
+from .meshes import merge_skinned_parts
 
 __all__ = ["read_gltf_character", "read_gltf_motion", "list_gltf_clips", "write_glb", "GltfRig", "load_rig"]
 
@@ -247,20 +248,7 @@ def _read_mesh(doc: GltfDoc, rig: GltfRig):
     if unweighted:
         warnings.warn(f"{doc.path}: {unweighted} skinned vertices have no weight; bound to their skin's first "
                       "joint", stacklevel=3)
-    if not parts:
-        return None
-    k = max(p[2].shape[1] for p in parts)
-    verts, faces, joints, weights = [], [], [], []
-    base = 0
-    for v, f, sj, sw in parts:
-        pad = k - sj.shape[1]
-        verts.append(v)
-        faces.append(f + base)
-        joints.append(np.pad(sj, ((0, 0), (0, pad)), mode="edge") if pad else sj)
-        weights.append(np.pad(sw, ((0, 0), (0, pad))) if pad else sw)
-        base += len(v)
-    return (np.concatenate(verts), np.concatenate(faces).reshape(-1, 3), np.concatenate(joints),
-            np.concatenate(weights))
+    return merge_skinned_parts(parts)
 
 
 def _attributes(doc: GltfDoc, prim, where: str) -> dict:
