@@ -27,7 +27,8 @@ def read_log(run: Path) -> tuple[list[dict], list[dict]]:
     return sorted(train, key=lambda r: r["step"]), sorted(val, key=lambda r: r["step"])
 
 
-def plot_curve(run: Path, out: Path, title: str | None = None) -> Path:
+def plot_curve(run: Path, out: Path, title: str | None = None, reference: float | None = None) -> Path:
+    """``reference``: a validation loss to draw as a line (the untrained model's, for a residual model)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -35,7 +36,7 @@ def plot_curve(run: Path, out: Path, title: str | None = None) -> Path:
     train, val = read_log(run)
     if not val:
         raise SystemExit(f"{run / 'train.log'}: no validation records")
-    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
+    fig, ax = plt.subplots(figsize=(10, 4.4), dpi=110)
     if train:
         buckets: dict[int, list[float]] = {}
         for r in train:
@@ -47,17 +48,19 @@ def plot_curve(run: Path, out: Path, title: str | None = None) -> Path:
             label="validation loss (held-out clips and characters)")
     ax.plot([r["step"] for r in val], [r["validation"]["position"] for r in val], "s--", color="C1",
             label="validation position term")
+    if reference is not None:
+        ax.axhline(reference, color="C3", lw=1, ls=":", label=f"untrained: the heuristic fill ({reference:.4f})")
     best = min(val, key=lambda r: r["validation"]["total"])
     ax.annotate(f"best {best['validation']['total']:.4f} at step {best['step']}",
-                (best["step"], best["validation"]["total"]), textcoords="offset points", xytext=(-10, 18),
-                ha="right", arrowprops={"arrowstyle": "->", "color": "0.3"}, fontsize=9)
+                (best["step"], best["validation"]["total"]), textcoords="offset points", xytext=(0, -30),
+                ha="center", arrowprops={"arrowstyle": "->", "color": "0.3"}, fontsize=9)
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     budget = train[-1].get("budget_seconds", 0.0) / 60.0 if train else 0.0
     ax.set_title(title or f"{run.name}: {val[-1]['step']} steps, {budget:.0f} compute minutes", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
@@ -70,8 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("run", help="run folder with train.log")
     p.add_argument("out", help="PNG to write")
     p.add_argument("--title", default=None)
+    p.add_argument("--reference", type=float, default=None, help="a validation loss to draw as a line")
     args = p.parse_args(argv)
-    print(plot_curve(Path(args.run), Path(args.out), args.title))
+    print(plot_curve(Path(args.run), Path(args.out), args.title, args.reference))
     return 0
 
 
