@@ -112,8 +112,8 @@ class ModelInfo:
                 if KEY_MEAN_LOCAL not in meta:
                     raise ModelError(f"contract {version} model lacks {KEY_MEAN_LOCAL}", path=source)
                 mean_local = tuple(tuple(float(x) for x in q) for q in json.loads(meta[KEY_MEAN_LOCAL]))
-                if len(mean_local) != slots.num_slots or any(len(q) != 4 for q in mean_local):
-                    raise ModelError(f"{KEY_MEAN_LOCAL} is not {slots.num_slots} quaternions", path=source)
+                if any(len(q) != 4 for q in mean_local):
+                    raise ModelError(f"{KEY_MEAN_LOCAL} is not a list of quaternions", path=source)
             flops = float(meta[KEY_FLOPS]) if KEY_FLOPS in meta else None
         except ModelError:
             raise

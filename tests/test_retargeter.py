@@ -195,7 +195,8 @@ class _DriftingModel:
 
     def __init__(self, window: int, drift: float):
         self.window, self.drift = window, drift
-        self.info = SimpleNamespace(slots=default_slots())
+        # A contract-1 stand-in: zeros in unobserved tokens, no fill.
+        self.info = SimpleNamespace(slots=default_slots(), fills_input=False, mean_local_array=lambda: None)
 
     def run(self, rotations, source_mask, target_static):
         q = np.where(source_mask[..., None] > 0, rotations, np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32))

@@ -50,7 +50,8 @@ def test_run_gives_unit_quaternions_for_any_batch_and_short_windows(tiny_model):
         q = quat.normalize(rng.normal(size=(b, w, n, 4)))  # float64 in: the session casts
         mask = (rng.random((b, w, n)) > 0.3).astype(np.float32)
         static = np.concatenate([rng.normal(scale=0.1, size=(b, n, 3)), np.ones((b, n, 1))], axis=-1)
-        out = s.run(q * mask[..., None], mask, static)
+        # Contract 2: every token carries a unit quaternion (the fill where unobserved).
+        out = s.run(q if s.info.fills_input else q * mask[..., None], mask, static)
         assert out.shape == (b, w, n, 4) and out.dtype == np.float32
         np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0, atol=1e-5)
 

@@ -54,8 +54,11 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     clip_fill = None
     if session.info.fills_input and observed.ndim == 2:
         # Per-frame gaps are interpolated across the whole clip (a window alone may not see both ends).
-        given = features.remove_heading(slot_rotations, yaw)
-        clip_fill = heuristic_fill(given, observed, slots, mean_local).astype(np.float32)
+        # float32 first, as the per-batch inputs are, so a per-frame mask that never changes gives the
+        # same numbers as the slot mask.
+        given = features.remove_heading(slot_rotations, yaw).astype(np.float32)
+        clip_fill = heuristic_fill(np.where(observed[..., None], given, 0.0).astype(np.float32), observed, slots,
+                                   mean_local).astype(np.float32)
         del given
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length

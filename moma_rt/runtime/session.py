@@ -79,6 +79,7 @@ class ModelSession:
         meta = self.session.get_modelmeta().custom_metadata_map
         self.info = ModelInfo.from_metadata(meta, str(self.path))
         self._check_slots()
+        self._check_fill()
         self._check_io()
 
     def _check_slots(self) -> None:
@@ -88,6 +89,12 @@ class ModelSession:
             raise ModelError(f"the model's slot set (version {theirs.version}, {theirs.num_slots} slots) differs "
                              f"from this moma-rt's (version {ours.version}, {ours.num_slots} slots); use a "
                              f"matching model", path=self.path)
+
+    def _check_fill(self) -> None:
+        mean = self.info.mean_local_array()
+        if mean is not None and mean.shape != (self.info.slots.num_slots, 4):
+            raise ModelError(f"moma.mean_local holds {mean.shape[0]} quaternions for {self.info.slots.num_slots} "
+                             "slots", path=self.path)
 
     def _check_io(self) -> None:
         inputs = {i.name: i for i in self.session.get_inputs()}
