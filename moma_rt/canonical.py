@@ -87,11 +87,13 @@ class CanonicalRig:
     def canonical_positions(self) -> np.ndarray:
         """Joint world positions in the canonical T-pose, root at its rest position. (J, 3)"""
         sk = self.skeleton
+        # Each bone's canonical vector at once, then summed down the tree (parents come first).
+        bone = np.zeros((sk.num_joints, 3))
+        bone[1:] = quat.rotate(self.canonical_rest[sk.parents[1:]], sk.rest_offsets[1:])
         p = np.zeros((sk.num_joints, 3))
         p[0] = sk.rest_offsets[0]
         for j in range(1, sk.num_joints):
-            par = sk.parents[j]
-            p[j] = p[par] + quat.rotate(self.canonical_rest[par], sk.rest_offsets[j])
+            p[j] = p[sk.parents[j]] + bone[j]
         # Re-attached joints (IK feet under the root) sit where their slot chain puts them.
         rest_rot, rest_pos = sk.rest_pose
         for j, k, _ in self._reattached:

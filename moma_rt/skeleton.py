@@ -16,6 +16,40 @@ from . import quat
 from .errors import InvalidDataError
 
 
+# Hierarchies with more levels than this take the lean level loop (:meth:`Skeleton._fk_deep`); every real
+# rig is far shallower and keeps the general one.
+DEEP_LEVELS = 64
+
+
+def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`quat.mul` with the same formula, without its per-call overhead (for the deep FK loop)."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    ux, uy, uz = u[..., 0], u[..., 1], u[..., 2]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out[..., 0] = uy * vz - uz * vy
+    out[..., 1] = uz * vx - ux * vz
+    out[..., 2] = ux * vy - uy * vx
+    return out
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """:func:`quat.rotate`, lean like :func:`_mul`."""
+    u = q[..., 1:]
+    t = 2.0 * _cross(u, v)
+    return v + q[..., :1] * t + _cross(u, t)
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a)
     a.setflags(write=False)
@@ -110,15 +144,19 @@ class Skeleton:
     @cached_property
     def ancestor_matrix(self) -> np.ndarray:
         """``m[a, j]`` is True when ``a`` is ``j`` or one of its ancestors. (J, J) bool"""
+        # Children before parents, each joint's row (itself and its descendants) OR-ed into its parent's:
+        # contiguous row operations, so a 10,000-joint chain takes a fraction of a second.
         m = np.eye(self.num_joints, dtype=bool)
-        for j in range(1, self.num_joints):
-            m[:, j] |= m[:, self.parents[j]]
+        for j in range(self.num_joints - 1, 0, -1):
+            m[self.parents[j]] |= m[j]
         return _frozen(m)
 
     @cached_property
     def _levels(self) -> tuple[np.ndarray, ...]:
         d = self.depth
-        return tuple(np.flatnonzero(d == k) for k in range(1, int(d.max()) + 1))
+        order = np.argsort(d, kind="stable")
+        bounds = np.flatnonzero(np.diff(d[order])) + 1
+        return tuple(np.split(order, bounds)[1:])
 
     # -- kinematics ------------------------------------------------------------------------------------
 
@@ -143,6 +181,8 @@ class Skeleton:
         world_pos = np.empty(lead + (self.num_joints, 3))
         world_rot[..., 0, :] = rotations[..., 0, :]
         world_pos[..., 0, :] = root_positions
+        if len(self._levels) > DEEP_LEVELS:
+            return self._fk_deep(rotations, root_positions, offsets)
         # Joints of one depth have their parents computed already: one vectorised step per level.
         for level in self._levels:
             par = self.parents[level]
@@ -150,6 +190,26 @@ class Skeleton:
             world_rot[..., level, :] = quat.mul(pr, rotations[..., level, :])
             world_pos[..., level, :] = world_pos[..., par, :] + quat.rotate(pr, offsets[..., level, :])
         return world_rot, world_pos
+
+    def _fk_deep(self, rotations: np.ndarray, root_positions: np.ndarray,
+                 offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`fk` for hierarchies with many levels (a 10,000-joint chain): the same level by level
+        products, joints first in memory and the quaternion algebra written out, so each level costs a few
+        small numpy calls instead of the general functions' axis juggling. Same shapes and formulas."""
+        rot = np.moveaxis(rotations, -2, 0)  # (J, ..., 4)
+        off = np.moveaxis(offsets, -2, 0)  # (J, ..., 3)
+        world_rot = np.empty(rot.shape)
+        world_pos = np.empty(off.shape)
+        world_rot[0] = rot[0]
+        world_pos[0] = root_positions
+        for level in self._levels:
+            par = self.parents[level]
+            if level.size == 1:  # a chain: plain indices, views instead of copies
+                level, par = int(level[0]), int(par[0])
+            pr = world_rot[par]
+            world_rot[level] = _mul(pr, rot[level])
+            world_pos[level] = world_pos[par] + _rotate(pr, off[level])
+        return np.moveaxis(world_rot, 0, -2), np.moveaxis(world_pos, 0, -2)
 
     @cached_property
     def rest_pose(self) -> tuple[np.ndarray, np.ndarray]:

@@ -466,26 +466,35 @@ def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: lis
                         None, np.asarray(end_parents, dtype=np.int64),
                         np.asarray(end_offsets, dtype=np.float64).reshape(-1, 3))
     t = values.shape[0]
-    rotations = np.empty((t, len(joints), 4))
+    # Vectorised over joints: the k-th rotation channel of every joint at once (identity where a joint has
+    # fewer), so a deep skeleton costs three quaternion products, not three per joint.
+    rotations = quat.identity((t, len(joints)))
+    rot_columns: list[list[tuple[int, int, int]]] = [[], [], []]  # per k: (joint, column, axis)
     translated: dict[int, np.ndarray] = {}
     column = 0
     for index, joint in enumerate(joints):
-        q = quat.identity((t,))
+        k = 0
         local = None
         for is_rotation, axis in joint.channels:
-            v = values[:, column]
-            column += 1
             if is_rotation:
-                unit = np.zeros(3)
-                unit[axis] = 1.0
-                q = quat.mul(q, quat.from_axis_angle(unit, np.deg2rad(v)))
+                rot_columns[k].append((index, column, axis))
+                k += 1
             else:
                 if local is None:
                     local = np.broadcast_to(joint.offset, (t, 3)).copy()
-                local[:, axis] = v
-        rotations[:, index] = q
+                local[:, axis] = values[:, column]
+            column += 1
         if local is not None:
             translated[index] = local
+    for entries in rot_columns:
+        if not entries:
+            continue
+        ji, ci, ai = (np.array(e, dtype=np.int64) for e in zip(*entries))
+        half = np.deg2rad(values[:, ci]) * 0.5  # (T, n)
+        q = np.zeros((t, len(ji), 4))
+        q[..., 0] = np.cos(half)
+        q[:, np.arange(len(ji)), 1 + ai] = np.sin(half)
+        rotations[:, ji] = quat.mul(rotations[:, ji], q)
     root_positions = translated.pop(0, None)
     if root_positions is None:
         root_positions = np.broadcast_to(offsets[0], (t, 3)).copy()
