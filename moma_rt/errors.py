@@ -64,3 +64,7 @@ class ModelError(MomaError):
 
 class OptionalDependencyError(MomaError):
     """A feature that needs an optional dependency which is not installed."""
+
+
+class LimitError(MomaError):
+    """A file that declares more than :mod:`moma_rt.limits` allows (frames, seconds, joints, bytes, nesting)."""

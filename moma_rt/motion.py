@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from . import quat
+from . import limits, quat
 from .errors import InvalidDataError
 from .skeleton import Skeleton
 
@@ -108,7 +108,10 @@ def sample_times(num_frames: int, fps_in: float, fps_out: float) -> np.ndarray:
     if num_frames <= 1:
         return np.zeros(max(num_frames, 0))
     duration = (num_frames - 1) / fps_in
-    count = int(np.floor(duration * fps_out + 1e-9)) + 1
+    limits.check("max_duration", duration, f"the clip lasts {duration:.6g} s")
+    span = duration * fps_out
+    limits.check("max_frames", span + 1, f"the clip resampled to {fps_out:g} fps has {span + 1:.6g} frames")
+    count = int(np.floor(span + 1e-9)) + 1
     return np.minimum(np.arange(count) * (fps_in / fps_out), num_frames - 1)
 
 
@@ -137,6 +140,8 @@ def resample(motion: Motion, fps: float) -> Motion:
         # Files that store 1/30 s as 0.0333333 read as 30.00003 fps: relabel rather than resample.
         return replace(motion, fps=float(fps))
     t = sample_times(motion.num_frames, motion.fps, fps)
+    limits.check("max_frame_joints", len(t) * motion.skeleton.num_joints,
+                 f"the clip resampled to {fps:g} fps has {len(t)} frames x {motion.skeleton.num_joints} joints")
     rot = interpolate_frames(motion.rotations, t, rotations=True)
     pos = interpolate_frames(motion.root_positions, t, rotations=False)
     tr = None if motion.translations is None else interpolate_frames(motion.translations, t, rotations=False)

@@ -308,6 +308,8 @@ def load_mapping_file(path: str | Path) -> dict[str, str | None]:
         raise MappingError(f"cannot read mapping file: {exc.strerror}", path=path) from None
     except UnicodeDecodeError:
         raise MappingError("mapping file is not UTF-8 text", path=path) from None
+    from . import limits
+    limits.check_json_depth(text, path, "the mapping file")  # both parsers recurse on nesting
     if path.suffix.lower() == ".toml":
         import tomllib
         try:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import quat
+from .. import limits, quat
 from ..errors import InvalidDataError, MomaError, ParseError, UnsupportedFormatError
 from ..frames import AXIS_VECTORS, to_y_up
 from ..motion import Motion
@@ -103,6 +103,9 @@ def read_bvh(path: str | Path, *, up_axis: str = "auto") -> Motion:
     lines = text.split("\n")
     joints, end_parents, end_offsets, motion_line = _parse_hierarchy(lines, path)
     frames, frame_time, data_line = _parse_motion_header(lines, motion_line, path)
+    # What the header declares, bounded before anything is allocated (a Frame Time of 1e6 s would make
+    # resampling to the network's rate allocate without end).
+    limits.check_clip(frames, len(joints), path, fps=1.0 / frame_time)
     data_start = _line_byte_offset(raw, data_line)
     num_channels = sum(len(j.channels) for j in joints)
     values = _parse_frames(raw[data_start:], data_line + 1, frames, num_channels, path, _last_line(lines))
@@ -115,6 +118,7 @@ def read_bvh(path: str | Path, *, up_axis: str = "auto") -> Motion:
 
 def _read_bytes(path: Path) -> bytes:
     try:
+        limits.check_file_size(path)
         raw = path.read_bytes()
     except FileNotFoundError:
         raise MomaError("file not found", path=path) from None

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import quat
+from .. import limits, quat
 from ..errors import InvalidDataError, MomaError, ParseError, UnsupportedFormatError
 from ..frames import to_y_up
 from ..motion import Motion
@@ -37,6 +37,7 @@ _ROOT_SIZE = 7  # position (3) + quaternion (4)
 
 def _load_json(path: Path, what: str):
     try:
+        limits.check_file_size(path, what)
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise MomaError(f"{what} not found", path=path) from None
@@ -44,6 +45,7 @@ def _load_json(path: Path, what: str):
         raise ParseError(f"{what} is not UTF-8 text: {err.reason}", path=path) from None
     except OSError as err:
         raise MomaError(f"cannot read {what}: {err.strerror or err}", path=path) from None
+    limits.check_json_depth(text, path, what)
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:

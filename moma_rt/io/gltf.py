@@ -29,7 +29,7 @@ from typing import Iterator
 
 import numpy as np
 
-from .. import quat
+from .. import limits, quat
 from ..character import Character
 from ..errors import ClipNotFoundError, InvalidDataError, MissingSkinError, MomaError, ParseError, \
     UnsupportedFormatError
@@ -41,7 +41,6 @@ __all__ = ["read_gltf_character", "read_gltf_motion", "list_gltf_clips", "write_
 
 DEFAULT_FPS = 30
 TRANSLATION_TOLERANCE = 1e-5  # of the skeleton's height: below it, joint translations count as rest
-MAX_FRAMES = 200_000  # about 1.9 h at 30 fps; longer spans are corrupt key times, not clips
 FRAME_CHUNK = 2048  # frames sampled per block, bounding memory on long clips
 INTERPOLATIONS = ("LINEAR", "STEP", "CUBICSPLINE")
 PATH_WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
@@ -124,20 +123,26 @@ def load_rig(doc: GltfDoc) -> GltfRig:
             if j not in seen:
                 seen.add(j)
                 joints.append(j)
-    chains = [doc.ancestors(j) for j in joints]
-    common = set(chains[0])
-    for chain in chains[1:]:
-        common &= set(chain)
-    if not common:
+    limits.check("max_joints", len(joints), f"the skins list {len(joints)} joints", doc.path)
+    # Joints below each node, summed children first: the lowest common ancestor is the deepest node above
+    # all of them, and the members are the nodes with a joint below them, from that node down. Linear in
+    # the nodes, so a 10,000-deep chain costs no more than a wide rig of the same size.
+    below = np.zeros(len(doc.nodes), dtype=np.int64)
+    below[joints] = 1
+    depth = np.zeros(len(doc.nodes), dtype=np.int64)
+    for n in doc.node_order:
+        p = int(doc.node_parents[n])
+        depth[n] = depth[p] + 1 if p >= 0 else 0
+    for n in reversed(doc.node_order):
+        p = int(doc.node_parents[n])
+        if p >= 0:
+            below[p] += below[n]
+    covering = np.flatnonzero(below == len(joints))
+    if covering.size == 0:
         raise UnsupportedFormatError("the skin joints hang from more than one scene root (no common ancestor "
                                      "node), so they do not form one skeleton", path=doc.path)
-    root = next(n for n in chains[0] if n in common)
-    members: set[int] = set()
-    for chain in chains:
-        for n in chain:
-            members.add(n)
-            if n == root:
-                break
+    root = int(covering[np.argmax(depth[covering])])
+    members = set(np.flatnonzero((below > 0) & (depth >= depth[root])).tolist())
     order: list[int] = []
     stack = [root]
     while stack:
@@ -516,8 +521,9 @@ def read_gltf_motion(path: str | Path, clip: str | int | None = None, fps: float
         t0 = min((c.times[0] for c in channels), default=0.0)
         t1 = max((c.times[-1] for c in channels), default=0.0)
         span = (t1 - t0) * fps
-        if span > MAX_FRAMES:
-            raise doc.error(f"animations[{a}] spans {t1 - t0:.4g} s, too long to sample at {fps} fps")
+        # Bounded before anything is sampled: two keys 6000 s apart would otherwise make 180,001 frames.
+        limits.check_clip(int(np.ceil(span - 1e-3)) + 1 if span > 0 else 1, rig.skeleton.num_joints, doc.path,
+                          fps=fps, what=f"animations[{a}]")
         count = int(np.ceil(span - 1e-3)) + 1 if span > 0 else 1
         times = t0 + np.arange(count) / fps
         skeleton = rig.skeleton
@@ -535,9 +541,7 @@ def read_gltf_motion(path: str | Path, clip: str | int | None = None, fps: float
 
 def _rigid_joint_world(doc: GltfDoc, rig: GltfRig, channels: list[_Channel], t: np.ndarray) -> np.ndarray:
     """Rigid world transforms of the joints at times ``t`` (T,) -> (T, J, 4, 4)."""
-    needed: set[int] = set()
-    for n in rig.joint_nodes:
-        needed.update(doc.ancestors(n))
+    needed = doc.with_ancestors(rig.joint_nodes)
     by_node: dict[int, dict[str, _Channel]] = {}
     for ch in channels:
         if ch.node in needed:

@@ -12,14 +12,18 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import os
+import re
+import stat
 import struct
+from functools import cached_property
 from pathlib import Path
 from urllib.parse import unquote
 
 import numpy as np
 
-from .. import quat
-from ..errors import InvalidDataError, MomaError, ParseError, UnsupportedFormatError
+from .. import limits, quat
+from ..errors import InvalidDataError, LimitError, MomaError, ParseError, UnsupportedFormatError
 
 GLB_MAGIC = b"glTF"
 CHUNK_JSON = 0x4E4F534A
@@ -34,6 +38,9 @@ ACCESSOR_SHAPES = {"SCALAR": (1, 1), "VEC2": (1, 2), "VEC3": (1, 3), "VEC4": (1,
 INTEGER_COMPONENTS = (5121, 5123, 5125)
 # Accessors with no bufferView are zero-filled; cap what such a file can make us allocate.
 MAX_ZERO_FILL_VALUES = 1 << 26
+ZERO_FILL_FACTOR = 4  # zero-filled accessors may total 4x the bytes the file holds ...
+ZERO_FILL_FLOOR = 1 << 20  # ... and always 1 MiB
+_SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")  # file:, http:, C: ... (a relative path has none)
 UNSUPPORTED_EXTENSIONS = ("KHR_draco_mesh_compression", "EXT_meshopt_compression", "KHR_meshopt_compression")
 
 
@@ -66,6 +73,7 @@ class GltfDoc:
         self.path = Path(path)
         self.gltf, self.blob = _load(self.path)
         self._buffers: dict[int, bytes] = {}
+        self._zero_filled = 0  # bytes of accessors without a bufferView, so far
         self._accessors: dict[int, np.ndarray] = {}
         self.nodes = self.list_of("nodes")
         self.accessors = self.list_of("accessors")
@@ -168,6 +176,15 @@ class GltfDoc:
             chain.append(int(self.node_parents[chain[-1]]))
         return chain
 
+    def with_ancestors(self, nodes) -> set[int]:
+        """``nodes`` and all their ancestors; linear in the nodes visited, however deep the hierarchy."""
+        out: set[int] = set()
+        for n in nodes:
+            while n >= 0 and n not in out:
+                out.add(n)
+                n = int(self.node_parents[n])
+        return out
+
     def node_trs(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Default translation (3,), rotation (w, x, y, z) and scale (3,) of ``nodes[i]``.
 
@@ -206,6 +223,22 @@ class GltfDoc:
 
     # -- binary data -------------------------------------------------------------------------------------
 
+    @cached_property
+    def held_bytes(self) -> int:
+        """Bytes the file really holds: the document, its binary chunk, and each buffer's data URI or file
+        (as much of it as byteLength declares), without reading any of them."""
+        total = self.path.stat().st_size
+        base = self.path.resolve().parent
+        for buf in self.buffers:
+            uri, length = get(buf, "uri"), get(buf, "byteLength")
+            length = int(length) if is_int(length) and length > 0 else 0
+            if isinstance(uri, str) and not uri.startswith("data:"):
+                try:
+                    total += min(length, (base / unquote(uri)).stat().st_size)
+                except (OSError, ValueError):
+                    pass
+        return total
+
     def buffer(self, i: int) -> bytes:
         """The bytes of ``buffers[i]``: the GLB chunk, a decoded data URI or a file beside the document."""
         if i in self._buffers:
@@ -213,27 +246,56 @@ class GltfDoc:
         where = f"buffers[{i}]"
         buf = self.buffers[i]
         uri = get(buf, "uri")
+        length = get(buf, "byteLength")
+        if not is_int(length) or length < 0:
+            raise self.error(f"{where}.byteLength is missing or invalid")
+        limits.check("max_bytes", length, f"{where}.byteLength {length}", self.path)
         if uri is None:
             if self.blob is None:
                 raise self.error(f"{where} has no uri and the file has no binary chunk")
             data = self.blob
         elif not isinstance(uri, str):
             raise self.error(f"{where}.uri must be a string")
-        elif uri.startswith("data:"):
-            data = decode_data_uri(uri, self, where)
         else:
-            file = self.path.parent / unquote(uri)
-            try:
-                data = file.read_bytes()
-            except OSError as e:
-                raise self.error(f"{where}: cannot read {file}: {e.strerror or e}") from None
-        length = get(buf, "byteLength")
-        if not is_int(length) or length < 0:
-            raise self.error(f"{where}.byteLength is missing or invalid")
+            data = self.read_uri(uri, f"{where}.uri", int(length))
         if len(data) < length:
             raise self.error(f"{where} is truncated: {len(data)} bytes, byteLength says {length}")
         self._buffers[i] = data
         return data
+
+    def read_uri(self, uri: str, where: str, length: int | None = None) -> bytes:
+        """The bytes a buffer or image URI names: a base64 ``data:`` URI, or a regular file inside this
+        document's own folder (after following links), of at most ``length`` bytes (all of it when None).
+
+        Absolute paths, ``..`` escapes, other schemes (``file:``, ``http:``) and anything that is not a
+        regular file (a FIFO, a device such as ``/dev/zero``) are refused, so a hostile file can neither
+        read nor leak other files nor block the reader.
+        """
+        if uri.startswith("data:"):
+            limits.check("max_bytes", len(uri) * 3 // 4, f"{where} (a data URI)", self.path)
+            return decode_data_uri(uri, self, where)
+        name = unquote(uri)
+        if _SCHEME.match(uri) or Path(name).is_absolute() or name.startswith(("/", "\\")) or "\0" in name:
+            raise self.error(f"{where} = {uri[:80]!r}: only data: URIs and relative paths inside the file's "
+                             "folder are read", UnsupportedFormatError)
+        base = self.path.resolve().parent
+        file = (base / name).resolve()
+        if not file.is_relative_to(base):
+            raise self.error(f"{where} = {uri[:80]!r} points outside the file's folder; refused",
+                             UnsupportedFormatError)
+        try:
+            st = os.stat(file)
+            if not stat.S_ISREG(st.st_mode):
+                raise self.error(f"{where}: {file} is not a regular file; refused")
+            if length is None:
+                length = st.st_size
+                limits.check("max_bytes", length, f"{where} ({file}) holds {length} bytes", self.path)
+            if st.st_size < length:
+                raise self.error(f"{where}: {file} is truncated: {st.st_size} bytes, byteLength says {length}")
+            with open(file, "rb") as f:
+                return f.read(length)
+        except OSError as e:
+            raise self.error(f"{where}: cannot read {file}: {e.strerror or e}") from None
 
     def buffer_view(self, i: int, where: str) -> tuple[bytes, int, int, int | None]:
         """(buffer bytes, byte offset, byte length, byte stride or None) of ``bufferViews[i]``."""
@@ -284,8 +346,14 @@ class GltfDoc:
         elem_bytes = cols * col_bytes
         bv = get(acc, "bufferView")
         if bv is None:
-            if count * ncomp > MAX_ZERO_FILL_VALUES:
-                raise self.error(f"{aw}.count = {count} is implausibly large")
+            # Zero-filled (usually with sparse values on top): nothing in the file bounds the count, so all
+            # such accessors together may not exceed what the file holds, a few times over.
+            self._zero_filled += count * elem_bytes
+            budget = max(ZERO_FILL_FLOOR, ZERO_FILL_FACTOR * self.held_bytes)
+            if count * ncomp > MAX_ZERO_FILL_VALUES or self._zero_filled > budget:
+                raise self.error(f"{aw}.count = {count} has no bufferView and asks for more than the file could "
+                                 f"hold ({self._zero_filled} bytes of zero-filled accessors, the file holds "
+                                 f"{self.held_bytes})", LimitError)
             values = np.zeros((count, ncomp), dtype=dtype)
         else:
             data, bv_off, bv_len, stride = self.buffer_view(bv, f"{aw}.bufferView")
@@ -387,6 +455,7 @@ def data_uri_mime(uri: str) -> str | None:
 
 def _load(path: Path) -> tuple[dict, bytes | None]:
     try:
+        limits.check_file_size(path)
         data = path.read_bytes()
     except OSError as e:
         raise MomaError(f"cannot read file: {e.strerror or e}", path=path) from None
@@ -400,6 +469,7 @@ def _load(path: Path) -> tuple[dict, bytes | None]:
             text = data.decode("utf-8-sig")
         except UnicodeDecodeError as e:
             raise ParseError(f"not UTF-8 JSON: {e.reason} at byte {e.start}", path=path) from None
+    limits.check_json_depth(text, path, "the glTF JSON")
     try:
         raw = json.loads(text)
     except json.JSONDecodeError as e:

@@ -20,13 +20,12 @@ import json
 import struct
 import warnings
 from pathlib import Path
-from urllib.parse import unquote
 
 import numpy as np
 
 from .. import quat
 from ..character import Character
-from ..errors import InvalidDataError, MomaError
+from ..errors import InvalidDataError, MomaError, ParseError
 from ..motion import Motion
 from .atomic import atomic_path
 from .gltf import clip_names, continuous_quaternions, load_rig, reading
@@ -257,8 +256,8 @@ def _embed_images(doc: GltfDoc, gltf: dict, blob: _Blob) -> None:
             mime = get(image, "mimeType") or data_uri_mime(uri)
         else:
             try:
-                data = (doc.path.parent / unquote(uri)).read_bytes()
-            except OSError:
+                data = doc.read_uri(uri, f"images[{i}].uri")  # refuses URIs that leave the file's folder
+            except ParseError:
                 warnings.warn(f"{doc.path}: images[{i}] ({uri}) not found; the GLB keeps its URI", stacklevel=4)
                 continue
             mime = get(image, "mimeType")

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import limits
 from ..errors import InvalidDataError, MomaError, ParseError, UnsupportedFormatError
 from ..motion import Motion
 from ..skeleton import Skeleton
@@ -79,6 +80,47 @@ def _get(data, key: str, path: Path, dtype_kind: str, ndim: int) -> np.ndarray:
     return a
 
 
+def _member_header(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype an ``.npy`` member declares, from its header alone."""
+    with archive.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+        else:
+            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+    return shape, dtype
+
+
+def _check_sizes(path: Path) -> None:
+    """Bound what the archive would make us allocate before any member is read: each member's inflated
+    size (as the zip directory declares it; reading stops there) and its array header's shape and bytes,
+    and the clip's frames and joints (see :mod:`moma_rt.limits`)."""
+    limits.check_file_size(path)
+    if not zipfile.is_zipfile(path):
+        return  # np.load says what it is
+    with zipfile.ZipFile(path) as archive:
+        shapes, inflated = {}, 0
+        for info in archive.infolist():
+            key = info.filename.removesuffix(".npy")
+            if key not in _REQUIRED + ("translations",):
+                continue  # never read
+            inflated += info.file_size
+            limits.check("max_bytes", inflated, f"the members read inflate to {inflated} bytes or more", path)
+            try:
+                shape, dtype = _member_header(archive, info)
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, RuntimeError) as err:
+                raise ParseError(f"key {key!r} has no readable array header: {err}", path=path) from None
+            nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            limits.check("max_bytes", nbytes, f"key {key!r} declares shape {shape} ({nbytes} bytes)", path)
+            shapes[key] = shape
+    rot = shapes.get("rotations")
+    if rot is not None and len(rot) == 3:
+        limits.check_clip(int(rot[0]), int(rot[1]), path)
+    names = shapes.get("names")
+    if names is not None and len(names) == 1:
+        limits.check("max_joints", int(names[0]), f"the skeleton has {int(names[0])} joints", path)
+
+
 def load_npz_motion(path: str | Path) -> Motion:
     """Read a motion written by :func:`save_npz_motion`; arrays come back exactly as saved.
 
@@ -90,6 +132,7 @@ def load_npz_motion(path: str | Path) -> Motion:
     """
     path = Path(path)
     try:
+        _check_sizes(path)
         data = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise MomaError("file not found", path=path) from None

@@ -100,6 +100,11 @@ class ModelSession:
         if len(shape) != 4 or shape[2] != s or shape[3] != 4:
             raise ModelError(f"input {INPUT_ROTATIONS} has shape {shape}, expected [B, W, {s}, 4] for the "
                              f"model's {s}-slot set", path=self.path)
+        out = outputs[OUTPUT_ROTATIONS].shape
+        # Symbolic dimensions (names, None) are checked on the first run; fixed ones must match now.
+        if len(out) != 4 or any(isinstance(d, int) and d != want for d, want in zip(out[2:], (s, 4))):
+            raise ModelError(f"output {OUTPUT_ROTATIONS} has shape {out}, expected [B, W, {s}, 4] for the "
+                             f"model's {s}-slot set", path=self.path)
 
     @property
     def window(self) -> int:
@@ -114,4 +119,11 @@ class ModelSession:
         feeds = {INPUT_ROTATIONS: np.ascontiguousarray(rotations, dtype=np.float32),
                  INPUT_SOURCE_MASK: np.ascontiguousarray(source_mask, dtype=np.float32),
                  INPUT_TARGET_STATIC: np.ascontiguousarray(target_static, dtype=np.float32)}
-        return self.session.run([OUTPUT_ROTATIONS], feeds)[0]
+        out = self.session.run([OUTPUT_ROTATIONS], feeds)[0]
+        if out.shape != feeds[INPUT_ROTATIONS].shape:
+            raise ModelError(f"output {OUTPUT_ROTATIONS} came back with shape {list(out.shape)} for input "
+                             f"{list(feeds[INPUT_ROTATIONS].shape)}; the model breaks the contract", path=self.path)
+        if not np.all(np.isfinite(out)):
+            raise ModelError(f"output {OUTPUT_ROTATIONS} holds NaN or infinite values; the model is broken "
+                             "(or was exported from a diverged checkpoint)", path=self.path)
+        return out
