@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ..errors import MomaError
 from ..io.atomic import write_text_atomic
-from .batch import FORMATS, BatchSettings, run_batch
+from .batch import FORMATS, BatchSettings, check_writable_file, run_batch, write_report
 
 DEMO_REMOVED = ("Spine1", "LeftHandIndex1", "LeftHandIndex2", "RightHandIndex1", "RightHandIndex2",
                 "LeftToeBase", "LeftToe_End", "RightToeBase", "RightToe_End", "HeadTop_End")
@@ -101,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(args.target).is_file():
             print(f"moma-retarget: {args.target}: target character not found", file=sys.stderr)
             return 2
+        if args.report:
+            check_writable_file(args.report)  # before any work: a lost report after hours of compute is worse
         settings = BatchSettings(target=args.target, out=args.out or "out", format=args.format, model=args.model,
                                  optimize=not args.no_optimize, lam=args.lam, method=args.method,
                                  mapping=args.mapping, jobs=max(1, args.jobs), threads=args.threads,
@@ -110,7 +112,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"moma-retarget: {exc}", file=sys.stderr)
         return 1
     if args.report:
-        write_text_atomic(args.report, json.dumps(report.to_dict(), indent=1, default=str))
+        try:
+            write_report(report, args.report)
+        except OSError as exc:
+            print(f"moma-retarget: {args.report}: cannot write the report: {exc.strerror or exc}", file=sys.stderr)
+            return 1
     n_ok, n_skip, n_bad = len(report.done), len(report.skipped), len(report.failed)
     print(f"{n_ok} retargeted, {n_skip} up to date, {n_bad} failed, {report.seconds:.1f} s"
           + (f"; report: {args.report}" if args.report else ""))
