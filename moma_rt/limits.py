@@ -91,7 +91,7 @@ def set_limits(**values) -> Limits:
 
 
 def _refuse(name: str, value, limit, what: str, path) -> LimitError:
-    return LimitError(f"{what} ({value:,.6g}) exceeds the limit {name} = {limit:,.6g}; if the file is meant to "
+    return LimitError(f"{what}, over the limit {name} = {limit:,.6g}; if the file is meant to "
                       f"be that large, raise it with {ENV[name]} or moma_rt.limits.set_limits({name}=...)",
                       path=path)
 

@@ -57,6 +57,8 @@ TRANSLATION_TOLERANCE = 1e-6
 # float noise gets position channels, so sub-threshold differences in a motion that keeps its translations
 # are not dropped (several of them along a chain would add up).
 WRITE_TRANSLATION_TOLERANCE = 1e-12
+# Indentation stops deepening here: a 10,000-deep chain would otherwise write 250 MB of tabs.
+MAX_INDENT = 32
 
 
 @dataclass
@@ -583,12 +585,12 @@ def write_bvh(motion: Motion, path: str | Path, *, rotation_order: str = "ZXY") 
         j, closing = stack.pop()
         if closing:
             for e in ends_of[j]:
-                pad = "\t" * depth
+                pad = "\t" * min(depth, MAX_INDENT)
                 out += [f"{pad}End Site", f"{pad}{{", f"{pad}\tOFFSET {_fmt(sk.end_site_offsets[e])}", f"{pad}}}"]
             depth -= 1
-            out.append("\t" * depth + "}")
+            out.append("\t" * min(depth, MAX_INDENT) + "}")
             continue
-        pad = "\t" * depth
+        pad = "\t" * min(depth, MAX_INDENT)
         out.append(f"{pad}{'ROOT' if j == 0 else 'JOINT'} {names[j]}")
         out.append(f"{pad}{{")
         out.append(f"{pad}\tOFFSET {_fmt(sk.rest_offsets[j])}")
