@@ -10,8 +10,8 @@ serves models with onnxruntime and never imports torch; ``moma_rt.export`` train
 from __future__ import annotations
 
 from .character import Character
-from .errors import (ClipNotFoundError, InvalidDataError, MappingError, MissingSkinError, ModelError,
-                     MomaError, ParseError, UnsupportedFormatError)
+from .errors import (ClipNotFoundError, InvalidDataError, LimitError, MappingError, MissingSkinError,
+                     ModelError, MomaError, ParseError, UnsupportedFormatError)
 from .io import list_clips, load_character, load_motion, save_motion
 from .motion import Motion
 from .skeleton import Skeleton
@@ -19,7 +19,7 @@ from .skeleton import Skeleton
 __version__ = "0.1.0"
 
 __all__ = [
-    "Character", "ClipNotFoundError", "InvalidDataError", "MappingError", "MissingSkinError", "ModelError",
+    "Character", "ClipNotFoundError", "InvalidDataError", "LimitError", "MappingError", "MissingSkinError", "ModelError",
     "MomaError", "Motion", "ParseError", "Skeleton", "UnsupportedFormatError", "list_clips",
     "load_character", "load_motion", "save_motion", "retarget_copy", "Retargeter", "__version__",
 ]
