@@ -39,7 +39,11 @@ def _lambda(text: str) -> float:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="moma-retarget", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="Files above the reader limits (frames, seconds, joints, bytes, JSON nesting) fail\n"
+                                       "with a message naming the limit; raise them with MOMA_MAX_FRAMES, MOMA_MAX_DURATION,\n"
+                                       "MOMA_MAX_JOINTS, MOMA_MAX_FRAME_JOINTS, MOMA_MAX_BYTES, MOMA_MAX_JSON_DEPTH\n"
+                                       "(see docs/build_farm.md).")
     p.add_argument("sources", nargs="*", help="motion files, folders or globs (BVH, GLB/glTF, NPZ, DeepMimic)")
     p.add_argument("--target", help="target character (skinned GLB/glTF, or a BVH skeleton)")
     p.add_argument("--out", default=None, help="output folder (default: out/, or moma_demo/ with --demo)")
