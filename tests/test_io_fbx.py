@@ -267,3 +267,23 @@ def test_real_files_retarget(data, targets, name, target):
         assert all(np.mean(p[:, hips, 1] > p[:, f, 1]) > 0.95 for f in feet)
     else:
         assert p[:, hips, 1].min() > 0.05
+
+
+def test_fbx_clips_obey_the_frame_and_byte_limits():
+    """An FBX take longer than the frame limit, or a file larger than the byte limit, is refused before the
+    clip is built, with the limit's name and how to raise it."""
+    from moma_rt import limits
+    from moma_rt.errors import LimitError
+
+    path = real_path("fbx", "amy_wave.fbx")  # 285 frames
+    try:
+        limits.set_limits(max_frames=100)
+        with pytest.raises(LimitError, match="max_frames") as err:
+            load_motion(path)
+        assert str(path) in str(err.value) and "MOMA_MAX_FRAMES" in str(err.value)
+        limits.set_limits(max_frames=None, max_bytes=1000)
+        with pytest.raises(LimitError, match="max_bytes"):
+            load_motion(path)
+    finally:
+        limits.set_limits(max_frames=None, max_bytes=None)
+    assert load_motion(path).num_frames == 285

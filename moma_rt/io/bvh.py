@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import quat
+from .. import limits, quat
 from ..errors import InvalidDataError, MomaError, ParseError, UnsupportedFormatError
 from ..frames import AXIS_VECTORS, to_y_up
 from ..motion import Motion
@@ -57,6 +57,8 @@ TRANSLATION_TOLERANCE = 1e-6
 # float noise gets position channels, so sub-threshold differences in a motion that keeps its translations
 # are not dropped (several of them along a chain would add up).
 WRITE_TRANSLATION_TOLERANCE = 1e-12
+# Indentation stops deepening here: a 10,000-deep chain would otherwise write 250 MB of tabs.
+MAX_INDENT = 32
 
 
 @dataclass
@@ -103,6 +105,9 @@ def read_bvh(path: str | Path, *, up_axis: str = "auto") -> Motion:
     lines = text.split("\n")
     joints, end_parents, end_offsets, motion_line = _parse_hierarchy(lines, path)
     frames, frame_time, data_line = _parse_motion_header(lines, motion_line, path)
+    # What the header declares, bounded before anything is allocated (a Frame Time of 1e6 s would make
+    # resampling to the network's rate allocate without end).
+    limits.check_clip(frames, len(joints), path, fps=1.0 / frame_time)
     data_start = _line_byte_offset(raw, data_line)
     num_channels = sum(len(j.channels) for j in joints)
     values = _parse_frames(raw[data_start:], data_line + 1, frames, num_channels, path, _last_line(lines))
@@ -115,6 +120,7 @@ def read_bvh(path: str | Path, *, up_axis: str = "auto") -> Motion:
 
 def _read_bytes(path: Path) -> bytes:
     try:
+        limits.check_file_size(path)
         raw = path.read_bytes()
     except FileNotFoundError:
         raise MomaError("file not found", path=path) from None
@@ -466,26 +472,35 @@ def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: lis
                         None, np.asarray(end_parents, dtype=np.int64),
                         np.asarray(end_offsets, dtype=np.float64).reshape(-1, 3))
     t = values.shape[0]
-    rotations = np.empty((t, len(joints), 4))
+    # Vectorised over joints: the k-th rotation channel of every joint at once (identity where a joint has
+    # fewer), so a deep skeleton costs three quaternion products, not three per joint.
+    rotations = quat.identity((t, len(joints)))
+    rot_columns: list[list[tuple[int, int, int]]] = [[], [], []]  # per k: (joint, column, axis)
     translated: dict[int, np.ndarray] = {}
     column = 0
     for index, joint in enumerate(joints):
-        q = quat.identity((t,))
+        k = 0
         local = None
         for is_rotation, axis in joint.channels:
-            v = values[:, column]
-            column += 1
             if is_rotation:
-                unit = np.zeros(3)
-                unit[axis] = 1.0
-                q = quat.mul(q, quat.from_axis_angle(unit, np.deg2rad(v)))
+                rot_columns[k].append((index, column, axis))
+                k += 1
             else:
                 if local is None:
                     local = np.broadcast_to(joint.offset, (t, 3)).copy()
-                local[:, axis] = v
-        rotations[:, index] = q
+                local[:, axis] = values[:, column]
+            column += 1
         if local is not None:
             translated[index] = local
+    for entries in rot_columns:
+        if not entries:
+            continue
+        ji, ci, ai = (np.array(e, dtype=np.int64) for e in zip(*entries))
+        half = np.deg2rad(values[:, ci]) * 0.5  # (T, n)
+        q = np.zeros((t, len(ji), 4))
+        q[..., 0] = np.cos(half)
+        q[:, np.arange(len(ji)), 1 + ai] = np.sin(half)
+        rotations[:, ji] = quat.mul(rotations[:, ji], q)
     root_positions = translated.pop(0, None)
     if root_positions is None:
         root_positions = np.broadcast_to(offsets[0], (t, 3)).copy()
@@ -570,12 +585,12 @@ def write_bvh(motion: Motion, path: str | Path, *, rotation_order: str = "ZXY") 
         j, closing = stack.pop()
         if closing:
             for e in ends_of[j]:
-                pad = "\t" * depth
+                pad = "\t" * min(depth, MAX_INDENT)
                 out += [f"{pad}End Site", f"{pad}{{", f"{pad}\tOFFSET {_fmt(sk.end_site_offsets[e])}", f"{pad}}}"]
             depth -= 1
-            out.append("\t" * depth + "}")
+            out.append("\t" * min(depth, MAX_INDENT) + "}")
             continue
-        pad = "\t" * depth
+        pad = "\t" * min(depth, MAX_INDENT)
         out.append(f"{pad}{'ROOT' if j == 0 else 'JOINT'} {names[j]}")
         out.append(f"{pad}{{")
         out.append(f"{pad}\tOFFSET {_fmt(sk.rest_offsets[j])}")

@@ -57,6 +57,7 @@ from .. import quat
 from ..character import Character
 from ..errors import (ClipNotFoundError, InvalidDataError, MissingSkinError, MomaError, OptionalDependencyError,
                       ParseError, UnsupportedFormatError)
+from .. import limits
 from ..motion import Motion
 from .meshes import merge_skinned_parts
 from ..skeleton import Skeleton
@@ -79,7 +80,10 @@ def _digest(path: str | Path, mode: str, clip: str | int | None = None, fps: flo
         clip = int(clip)
     if clip is not None and not isinstance(clip, (str, int)):
         raise ClipNotFoundError(f"a clip is a name or an index, got {clip!r}", path=path)
-    args = [sys.executable, str(WORKER), str(path), mode, json.dumps(clip), "" if fps is None else repr(float(fps))]
+    if Path(path).exists():
+        limits.check_file_size(path, "FBX file")  # before a child process reads it
+    args = [sys.executable, str(WORKER), str(path), mode, json.dumps(clip), "" if fps is None else repr(float(fps)),
+            repr(float(limits.limits().max_frames))]
     try:
         proc = subprocess.run(args, capture_output=True, timeout=WORKER_TIMEOUT, check=False)
     except subprocess.TimeoutExpired:
@@ -304,6 +308,9 @@ def read_fbx_motion(path: str | Path, clip: str | int | None = None, fps: float 
     if problem == "missing":
         raise ClipNotFoundError(f"no clip {clip!r}; the file holds {len(names)}: {', '.join(names)}", path=path)
     if problem == "span":
+        span = d["t1"] - d["t0"]
+        if np.isfinite(span):  # the frame limit: a LimitError saying how to raise it
+            limits.check_clip(int(span * d["rate"]) + 1, 1, path, what=f"take {names[d['clip']]!r}")
         raise ParseError(f"take {names[d['clip']]!r} spans {d['t0']:.4g} to {d['t1']:.4g} s, which cannot be "
                          f"sampled at {d['rate']:g} fps", path=path)
     try:
@@ -313,6 +320,7 @@ def read_fbx_motion(path: str | Path, clip: str | int | None = None, fps: float 
         rot = continuous_quaternions(rot)
         deviation = np.abs(trans[:, 1:] - skeleton.rest_offsets[1:]).max(initial=0.0)
         translations = trans if deviation > TRANSLATION_TOLERANCE * skeleton_scale(skeleton) else None
+        limits.check_clip(rot.shape[0], skeleton.num_joints, path, fps=d["rate"])
         return Motion(skeleton, rot, trans[:, 0].copy(), d["rate"], translations, names[d["clip"]])
     except MomaError as e:
         raise e.with_path(path)

@@ -62,7 +62,7 @@ def _load(ufbx, path: str, geometry: bool, animation: bool):
         ignore_geometry=not geometry, ignore_animation=not animation, load_external_files=False))
 
 
-def digest(path: str, mode: str, clip=None, fps: float | None = None) -> dict:
+def digest(path: str, mode: str, clip=None, fps: float | None = None, max_frames: int = 200_000) -> dict:
     """What :mod:`moma_rt.io.fbx` needs of the file, as plain data (see the keys below)."""
     import ufbx
 
@@ -138,7 +138,7 @@ def digest(path: str, mode: str, clip=None, fps: float | None = None) -> dict:
     rate = float(fps) if fps else (fps_file if math.isfinite(fps_file) and 0 < fps_file <= 1000 else 30.0)
     t0, t1 = float(stacks[a].time_begin), float(stacks[a].time_end)
     out.update(clip=a, rate=rate, t0=t0, t1=t1)
-    if not (math.isfinite(t0) and math.isfinite(t1)) or max(t1 - t0, 0.0) * rate > 200_000:
+    if not (math.isfinite(t0) and math.isfinite(t1)) or max(t1 - t0, 0.0) * rate > max_frames:
         out["clip_error"] = "span"
         return out
     count = int(math.floor(max(t1 - t0, 0.0) * rate + 1e-6)) + 1
@@ -191,13 +191,14 @@ def main() -> None:
     path, mode = sys.argv[1], sys.argv[2]
     clip = json.loads(sys.argv[3]) if len(sys.argv) > 3 else None
     fps = float(sys.argv[4]) if len(sys.argv) > 4 and sys.argv[4] else None
+    max_frames = int(float(sys.argv[5])) if len(sys.argv) > 5 else 200_000
     try:
         import ufbx  # noqa: F401
     except ImportError:
         result = {"error": ("missing", "ufbx is not installed")}
     else:
         try:
-            result = digest(path, mode, clip, fps)
+            result = digest(path, mode, clip, fps, max_frames)
         except Exception as e:  # noqa: BLE001 - reported to the parent, which names the file
             result = {"error": (type(e).__name__, str(e))}
     data = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ..errors import MomaError
 from ..io.atomic import write_text_atomic
-from .batch import FORMATS, BatchSettings, run_batch
+from .batch import FORMATS, BatchSettings, check_writable_file, run_batch, write_report
 
 DEMO_REMOVED = ("Spine1", "LeftHandIndex1", "LeftHandIndex2", "RightHandIndex1", "RightHandIndex2",
                 "LeftToeBase", "LeftToe_End", "RightToeBase", "RightToe_End", "HeadTop_End")
@@ -39,7 +39,11 @@ def _lambda(text: str) -> float:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="moma-retarget", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="Files above the reader limits (frames, seconds, joints, bytes, JSON nesting) fail\n"
+                                       "with a message naming the limit; raise them with MOMA_MAX_FRAMES, MOMA_MAX_DURATION,\n"
+                                       "MOMA_MAX_JOINTS, MOMA_MAX_FRAME_JOINTS, MOMA_MAX_BYTES, MOMA_MAX_JSON_DEPTH\n"
+                                       "(see docs/build_farm.md).")
     p.add_argument("sources", nargs="*", help="motion files, folders or globs (BVH, GLB/glTF, NPZ, DeepMimic)")
     p.add_argument("--target", help="target character (skinned GLB/glTF, or a BVH skeleton)")
     p.add_argument("--out", default=None, help="output folder (default: out/, or moma_demo/ with --demo)")
@@ -101,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(args.target).is_file():
             print(f"moma-retarget: {args.target}: target character not found", file=sys.stderr)
             return 2
+        if args.report:
+            check_writable_file(args.report)  # before any work: a lost report after hours of compute is worse
         settings = BatchSettings(target=args.target, out=args.out or "out", format=args.format, model=args.model,
                                  optimize=not args.no_optimize, lam=args.lam, method=args.method,
                                  mapping=args.mapping, jobs=max(1, args.jobs), threads=args.threads,
@@ -110,7 +116,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"moma-retarget: {exc}", file=sys.stderr)
         return 1
     if args.report:
-        write_text_atomic(args.report, json.dumps(report.to_dict(), indent=1, default=str))
+        try:
+            write_report(report, args.report)
+        except OSError as exc:
+            print(f"moma-retarget: {args.report}: cannot write the report: {exc.strerror or exc}", file=sys.stderr)
+            return 1
     n_ok, n_skip, n_bad = len(report.done), len(report.skipped), len(report.failed)
     print(f"{n_ok} retargeted, {n_skip} up to date, {n_bad} failed, {report.seconds:.1f} s"
           + (f"; report: {args.report}" if args.report else ""))
