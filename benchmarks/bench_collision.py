@@ -10,16 +10,22 @@ canonical T-pose filtered). Per case and method it reports:
 - MSE of the output against the input (height-normalised, root-aligned), and the MSE against the source
   clip on the joints both skeletons map to the same slot, before and after, with its relative change (the
   paper's "MSE to the ground truth rises" measure);
-- jitter (mean joint jerk of the output over the input's);
-- milliseconds per frame of the optimisation (detections, solves and the guard's final pass), the wall
-  time of the whole call per frame (with the report's untimed counting), and collisions per frame;
-- frames the guard handed back unsmoothed, as the best checked candidate, or as the input.
+- the jerk ratio (mean joint jerk, third difference of joint positions, of the output over the input's) and
+  the foot-skate ratio (``metrics.foot_skate`` of the output over the input's);
+- milliseconds per frame of the optimisation, the wall time of the whole call per frame, and collisions per
+  frame; the machine's numpy fp32 matmul GFLOP/s measured beside every timing;
+- frames the guard handed back as the best checked candidate or as the input.
+
+Every case runs twice in the same run: the current solver, and the per-frame solver of commit
+``OLD_SOLVER_REF`` (checked out with ``git archive`` into a temporary folder and run in a subprocess), so
+the two are timed under the same conditions.
 
 Usage::
 
-    python3 benchmarks/bench_collision.py                # full: all cases, 60 frames each, sweep, plots
+    python3 benchmarks/bench_collision.py                # all cases, 60 frames each, sweep, plots
     python3 benchmarks/bench_collision.py --quick        # five cases, 12 frames, a 4-point sweep
     python3 benchmarks/bench_collision.py --out docs     # also write the markdown table and PNGs there
+    python3 benchmarks/bench_collision.py --no-old       # the current solver only
 
 Timings depend on what else runs on the machine: the load average is printed with every row.
 """
@@ -36,14 +42,18 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# A worker running the old solver puts that checkout first instead.
+sys.path.insert(0, os.environ.get("MOMA_BENCH_CODE") or str(Path(__file__).resolve().parents[1]))
 
 import moma_rt  # noqa: E402
 from moma_rt.paths import data_dir  # noqa: E402
 from moma_rt.runtime import retargeter as rtg  # noqa: E402
 from moma_rt.runtime.collision import CollisionModel, optimize_collisions  # noqa: E402
 from moma_rt.runtime.collision.parts import hand_groups  # noqa: E402
-from moma_rt.runtime.metrics import jitter, mse  # noqa: E402
+from moma_rt.runtime.metrics import foot_skate, jitter, mse  # noqa: E402
+
+# The last commit of the per-frame solver (issue 11 replaced it by the window solver).
+OLD_SOLVER_REF = "9be4057"
 
 CHARACTERS = {
     "Xbot": "characters/mixamo/Xbot.glb",
@@ -55,7 +65,7 @@ CHARACTERS = {
     "Wizard": "characters/quaternius/Wizard.glb",
 }
 # Motion files used as sources (no character).
-MOTIONS = {"Bandai": "motions/bandai-1/data/dataset-1_walk_normal_001.bvh"}
+MOTIONS = {"Bandai": "motions/bandai-1/data/dataset-1_walk_normal_001.bvh", "CMU": "motions/cmu/01_01.bvh"}
 
 # (target, source character, source clip): clips with arm-body contact (talk, walk, run, dance).
 CASES = [
@@ -69,9 +79,10 @@ CASES = [
     ("girl", "girl", "RunTrack"),
     ("girl", "Bandai", "walk_normal_001"),
     ("Wizard", "Bandai", "walk_normal_001"),
+    ("Xbot", "CMU", "01_01"),
 ]
 QUICK_CASES = [("Xbot", "Ybot", "talk"), ("Soldier", "Ybot", "talk"), ("girl", "girl", "RunTrack"),
-               ("girl", "Bandai", "walk_normal_001"), ("Wizard", "Bandai", "walk_normal_001")]
+               ("Wizard", "Bandai", "walk_normal_001"), ("Xbot", "CMU", "01_01")]
 SWEEP_CASE = ("Xbot", "Ybot", "talk")
 
 
@@ -87,7 +98,9 @@ def make_input(target: str, source: str, clip: str, frames: int, cache: dict):
         src = moma_rt.load_motion(data_dir() / MOTIONS[source])
     else:
         src = moma_rt.load_motion(data_dir() / CHARACTERS[source], clip=clip)
-    src = src.slice(0, min(frames, src.num_frames))
+    # A 120 fps source gets the same duration as a 30 fps one.
+    n = frames * max(1, int(round(src.fps / 30.0)))
+    src = src.slice(0, min(n, src.num_frames))
     out = rtg_instance(cache).retarget(src, load(target, cache), method="copy", optimize=False).motion
     return out, src, f"copy {source} {clip}"
 
@@ -133,55 +146,101 @@ def mse_to_source(motion, character, source, source_height: float) -> float | No
     return float(np.mean(np.sum(d * d, axis=-1)))
 
 
-def run_case(target, source, clip, frames, methods, cache, options):
+def matmul_gflops(n: int = 512, repeats: int = 5) -> float:
+    """numpy fp32 matmul GFLOP/s of this machine right now (best of ``repeats``)."""
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n), dtype=np.float32)
+    b = rng.standard_normal((n, n), dtype=np.float32)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * n ** 3 / best / 1e9
+
+
+def skate(motion, character) -> float:
+    return foot_skate(motion, height=character.height())
+
+
+def run_case(target, source, clip, frames, methods, cache, options, solver="new"):
     character = load(target, cache)
     motion, src, label = make_input(target, source, clip, frames, cache)
     model, variable = product_model(character, cache)
     src_height = src.skeleton.height()
     mse_src_in = mse_to_source(motion, character, src, src_height)
+    skate_in = skate(motion, character)
     rows = []
     for method in methods:
+        gflops = matmul_gflops()
         start = time.perf_counter()
         out, rep = optimize_collisions(motion, character, method=method, model=model, variable_joints=variable,
                                        **options)
         wall = (time.perf_counter() - start) * 1e3 / motion.num_frames
         s = rep.summary()
         mse_src_out = mse_to_source(out, character, src, src_height)
-        row = dict(target=target, faces=character.num_faces, input=label, method=method, frames=motion.num_frames,
+        skate_out = skate(out, character)
+        row = dict(target=target, faces=character.num_faces, input=label, method=method, solver=solver,
+                   frames=motion.num_frames, fps=round(motion.fps), gflops=gflops,
                    fie_before=s["fie_before"], fie_after=s["fie_after"],
-                   fie_change=100.0 * (s["fie_after"] / s["fie_before"] - 1.0) if s["fie_before"] > 0 else 0.0,
+                   removed=(100.0 * (1.0 - s["collisions_after"] / s["collisions_before"])
+                            if s["collisions_before"] > 0 else 100.0),
                    mse_vs_input=mse(out, motion, character.height()),
                    mse_src_before=mse_src_in, mse_src_after=mse_src_out,
                    mse_src_change=(100.0 * (mse_src_out / mse_src_in - 1.0)
                                    if mse_src_in and mse_src_in > 1e-12 and mse_src_out is not None else None),
-                   jitter=jitter(out, motion) if motion.num_frames >= 4 else float("nan"),
+                   jerk=jitter(out, motion) if motion.num_frames >= 4 else float("nan"),
+                   skate=skate_out / skate_in if skate_in > 0 else (1.0 if skate_out == 0 else float("inf")),
                    ms_per_frame=s["ms_per_frame"], ms_median=float(np.median(rep.ms_per_frame)),
-                   ms_steady=float(np.mean(rep.ms_per_frame[1:])) if motion.num_frames > 1 else s["ms_per_frame"],
-                   wall_ms=wall, kept=f"{s.get('frames_unsmoothed', '-')}/{s.get('frames_checked', '-')}/{s.get('frames_input', '-')}",
+                   wall_ms=wall, kept=f"{s.get('frames_checked', '-')}/{s.get('frames_input', '-')}",
                    collisions_before=s["collisions_before"], collisions_after=s["collisions_after"],
                    iterations=s["iterations"], detections=s["detections"], load=os.getloadavg()[0],
-                   per_frame=dict(ms=rep.ms_per_frame.tolist(), collisions=rep.collisions_before.tolist()))
+                   per_frame=dict(ms=np.asarray(rep.ms_per_frame).tolist(),
+                                  collisions=np.asarray(rep.collisions_before).tolist()))
         rows.append(row)
-        print(format_row(row), flush=True)
     return rows
 
 
-HEADER = ("| target (faces) | input | method | frames | coll./frame before -> after | FIE % before -> after "
-          "(change) | MSE vs input | MSE vs source before -> after (change) | jitter | ms/frame: mean, median, "
-          "mean without the cold first frame | wall ms/frame | iters | det. | kept u/c/i | load |")
-RULE = "|" + "---|" * 15
+def old_checkout(ref: str) -> Path:
+    """``ref``'s moma_rt, archived into a temporary folder (once per run)."""
+    import subprocess
+    import tempfile
+
+    root = Path(tempfile.mkdtemp(prefix="moma-old-solver-"))
+    repo = Path(__file__).resolve().parents[1]
+    archive = subprocess.run(["git", "-C", str(repo), "archive", ref, "moma_rt"], check=True, capture_output=True)
+    subprocess.run(["tar", "-x", "-C", str(root)], input=archive.stdout, check=True)
+    return root
 
 
-def format_row(r) -> str:
+def run_old_case(code: Path, case, frames, methods, options) -> list[dict]:
+    """:func:`run_case` under the old solver's code, in a subprocess."""
+    import subprocess
+
+    env = dict(os.environ, MOMA_BENCH_CODE=str(code), PYTHONPATH=str(code), MOMA_DATA=str(data_dir()))
+    job = json.dumps(dict(case=list(case), frames=frames, methods=methods, options=options))
+    done = subprocess.run([sys.executable, __file__, "--worker", job], env=env, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"old solver worker failed: {done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+HEADER = ("| target (faces) | input (fps) | method | solver | frames | coll./frame before -> after (removed) | "
+          "FIE % before -> after | MSE vs source before -> after (change) | jerk ratio | foot-skate ratio | "
+          "ms/frame mean, median | wall ms/frame | GFLOP/s | new/old ms | iters | det. | kept c/i | load |")
+RULE = "|" + "---|" * 18
+
+
+def format_row(r, old=None) -> str:
     src = "n/a"
     if r["mse_src_before"] is not None and r["mse_src_after"] is not None:
         src = f"{r['mse_src_before']:.2e} -> {r['mse_src_after']:.2e} ({r['mse_src_change']:+.1f}%)"
-    return (f"| {r['target']} ({r['faces']}) | {r['input']} | {r['method']} | {r['frames']} | "
-            f"{r['collisions_before']:.0f} -> {r['collisions_after']:.1f} | "
-            f"{r['fie_before']:.3f} -> {r['fie_after']:.3f} ({r['fie_change']:+.0f}%) | {r['mse_vs_input']:.2e} | "
-            f"{src} | {r['jitter']:.2f} | {r['ms_per_frame']:.1f}, {r['ms_median']:.1f}, {r['ms_steady']:.1f} | "
-            f"{r['wall_ms']:.1f} | {r['iterations']:.1f} | "
-            f"{r['detections']:.2f} | {r['kept']} | {r['load']:.1f} |")
+    ratio = f"{r['ms_per_frame'] / old['ms_per_frame']:.2f}" if old and old["ms_per_frame"] > 0 else ""
+    return (f"| {r['target']} ({r['faces']}) | {r['input']} ({r['fps']}) | {r['method']} | {r['solver']} | "
+            f"{r['frames']} | {r['collisions_before']:.1f} -> {r['collisions_after']:.1f} ({r['removed']:.0f}%) | "
+            f"{r['fie_before']:.3f} -> {r['fie_after']:.3f} | {src} | {r['jerk']:.2f} | {r['skate']:.2f} | "
+            f"{r['ms_per_frame']:.1f}, {r['ms_median']:.1f} | {r['wall_ms']:.1f} | {r['gflops']:.0f} | {ratio} | "
+            f"{r['iterations']:.1f} | {r['detections']:.2f} | {r['kept']} | {r['load']:.1f} |")
 
 
 def lambda_sweep(lams, frames, cache, options):
@@ -323,50 +382,70 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="five cases, 12 frames, a 4-point sweep")
     ap.add_argument("--lams", default=None, help="comma-separated lambdas of the sweep")
-    ap.add_argument("--frames", type=int, default=None, help="frames per case (default 60, quick 12)")
+    ap.add_argument("--frames", type=int, default=None, help="frames per case at 30 fps (default 60, quick 12)")
     ap.add_argument("--out", type=Path, default=None, help="write collision_results.md/.json and PNGs here")
     ap.add_argument("--no-sweep", action="store_true")
-    ap.add_argument("--methods", default="face,vertex")
-    ap.add_argument("--low-lambda", type=float, default=None,
-                    help="also run the face method at this lambda on every case (full mode default 0.1)")
+    ap.add_argument("--methods", default="face")
+    ap.add_argument("--cases", default=None, help="comma-separated case numbers (0-based) of CASES")
+    ap.add_argument("--low-lambda", type=float, default=None, help="also run the face method at this lambda")
+    ap.add_argument("--no-old", action="store_true", help="skip the old per-frame solver")
+    ap.add_argument("--old-ref", default=OLD_SOLVER_REF, help="git commit of the old solver")
     ap.add_argument("--detect", action="store_true", help="only compare detection algorithms")
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker:
+        job = json.loads(args.worker)
+        rows = run_case(*job["case"], job["frames"], job["methods"], {}, job["options"], solver="old")
+        print(json.dumps(rows))
+        return 0
     if not (data_dir() / "characters").is_dir():
         print(f"no real data at {data_dir()} (set MOMA_DATA)", file=sys.stderr)
         return 2
     frames = args.frames or (12 if args.quick else 60)
     cases = QUICK_CASES if args.quick else CASES
+    if args.cases:
+        cases = [CASES[int(i)] for i in args.cases.split(",")]
     methods = args.methods.split(",")
     cache: dict = {}
     options: dict = {}
-    print(f"load average at start: {os.getloadavg()}; cores: {os.cpu_count()}")
+    print(f"load average at start: {os.getloadavg()}; cores: {os.cpu_count()}; "
+          f"numpy fp32 matmul {matmul_gflops():.0f} GFLOP/s")
     if args.detect:
         for r in compare_detection():
             print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in r.items()}))
         print(f"load average at end: {os.getloadavg()}")
         return 0
+    code = None if args.no_old else old_checkout(args.old_ref)
     print(HEADER)
     print(RULE)
-    rows = []
+    rows, lines = [], []
     start = time.perf_counter()
-    low = args.low_lambda if args.low_lambda is not None else (None if args.quick else 0.1)
+    variants = [(options, "")]
+    if args.low_lambda is not None:
+        variants.append((dict(options, lam=args.low_lambda), f", lam {args.low_lambda:g}"))
     for case in cases:
-        rows.extend(run_case(*case, frames, methods, cache, options))
-        if low is not None and "face" in methods:
-            extra = run_case(*case, frames, ["face"], cache, dict(options, lam=low))
-            for r in extra:
-                r["method"] = f"face, lam {low:g}"
-            rows.extend(extra)
+        for opts, suffix in variants:
+            new = run_case(*case, frames, methods, cache, opts)
+            old = run_old_case(code, case, frames, methods, opts) if code is not None else [None] * len(new)
+            for n, o in zip(new, old):
+                for r in (n, o):
+                    if r is None:
+                        continue
+                    r["method"] += suffix
+                    rows.append(r)
+                    lines.append(format_row(r, o if r is n else None))
+                    print(lines[-1], flush=True)
     sweep = None
     if not args.no_sweep:
-        lams = (0.3, 0.5, 0.7, 0.9) if args.quick else (0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
+        lams = (0.3, 0.5, 0.7, 0.9) if args.quick else (0.1, 0.3, 0.5, 0.7, 0.9)
         if args.lams:
             lams = tuple(float(v) for v in args.lams.split(","))
         sweep = lambda_sweep(lams, frames, cache, options)
-    print(f"total {time.perf_counter() - start:.1f} s; load average at end: {os.getloadavg()}")
+    print(f"total {time.perf_counter() - start:.1f} s; load average at end: {os.getloadavg()}; "
+          f"numpy fp32 matmul {matmul_gflops():.0f} GFLOP/s")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        table = "\n".join([HEADER, RULE] + [format_row(r) for r in rows]) + "\n"
+        table = "\n".join([HEADER, RULE] + lines) + "\n"
         (args.out / "collision_results.md").write_text(table, encoding="utf-8")
         (args.out / "collision_results.json").write_text(json.dumps(dict(rows=rows, sweep=sweep), indent=1),
                                                          encoding="utf-8")

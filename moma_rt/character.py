@@ -94,18 +94,57 @@ class Character:
 
     def skinning_transforms(self, world_rotations: np.ndarray, world_positions: np.ndarray) -> np.ndarray:
         """Per-joint 3x4 transforms from the rest pose to the posed one. (..., J, 4), (..., J, 3) -> (..., J, 3, 4)"""
-        rest_rot, rest_pos = self.skeleton.rest_pose
-        delta = quat.mul(world_rotations, quat.conj(rest_rot))
-        m = quat.to_matrix(delta)
-        t = world_positions - np.einsum("...ij,...j->...i", m, np.broadcast_to(rest_pos, world_positions.shape))
+        return self.joint_transforms(quat.to_matrix(world_rotations), world_positions)
+
+    def joint_transforms(self, world_matrices: np.ndarray, world_positions: np.ndarray,
+                         scale: float = 1.0) -> np.ndarray:
+        """Rest-to-posed transforms ``[W_j R_rest_j^T | p_j - W_j R_rest_j^T scale r_j]`` of every joint.
+
+        Args:
+            world_matrices: joint world rotation matrices. (..., J, 3, 3)
+            world_positions: joint world positions, already multiplied by ``scale``. (..., J, 3)
+            scale: multiplies every length (the rest positions here, the vertices where they are applied).
+
+        Returns:
+            (..., J, 3, 4): ``m @ [scale * v, 1]`` is a vertex of the rest mesh moved rigidly with joint j.
+        """
+        rest_rot_t, rest_pos = self._rest_frames
+        m = np.matmul(world_matrices, rest_rot_t)
+        t = world_positions - np.einsum("...ij,...j->...i", m, np.broadcast_to(rest_pos * scale, world_positions.shape))
         return np.concatenate([m, t[..., None]], axis=-1)
+
+    @cached_property
+    def _rest_frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """Transposed rest world rotation matrices (J, 3, 3) and rest positions (J, 3)."""
+        rest_rot, rest_pos = self.skeleton.rest_pose
+        return np.swapaxes(quat.to_matrix(rest_rot), -1, -2), np.asarray(rest_pos)
+
+    @cached_property
+    def _skin_operands(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        """The weights as (J, V) CSR and the rest vertices component-major (3, V): what :meth:`_blend` uses."""
+        return self.weight_matrix.T.tocsr(), np.ascontiguousarray(np.asarray(self.vertices).T)
+
+    def skin_frame(self, world_matrices: np.ndarray, world_positions: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """Linear blend skinning of one frame from rotation matrices: the fast path of the shape stage.
+
+        Args:
+            world_matrices: joint world rotation matrices. (J, 3, 3)
+            world_positions: joint world positions, already multiplied by ``scale``. (J, 3)
+            scale: multiplies every length of the result (1 / height in the optimizer).
+
+        Returns:
+            posed vertices times ``scale``, (V, 3), a transposed view of a component-major (3, V) array.
+        """
+        m = self.joint_transforms(world_matrices, world_positions, scale)
+        return self._blend(m[None], scale)[0].T
 
     def skin_heights(self, world_rotations: np.ndarray, world_positions: np.ndarray) -> np.ndarray:
         """The posed vertices' heights (y) only: ``skin(...)[..., 1]`` at a third of the cost.
 
         (T, J, 4), (T, J, 3) -> (T, V)
         """
-        return self._skin_rows(np.asarray(world_rotations), np.asarray(world_positions), slice(1, 2))[..., 0]
+        m = self.skinning_transforms(np.asarray(world_rotations), np.asarray(world_positions))[:, :, 1:2]
+        return self._blend(m)[:, 0]
 
     def skin(self, world_rotations: np.ndarray, world_positions: np.ndarray) -> np.ndarray:
         """Linear blend skinning of a batch of frames.
@@ -120,20 +159,26 @@ class Character:
         single = np.ndim(world_rotations) == 2
         wr = np.asarray(world_rotations)[None] if single else np.asarray(world_rotations)
         wp = np.asarray(world_positions)[None] if single else np.asarray(world_positions)
-        out = self._skin_rows(wr, wp, slice(0, 3))
+        out = np.ascontiguousarray(np.swapaxes(self._blend(self.skinning_transforms(wr, wp)), 1, 2))
         return out[0] if single else out
 
-    def _skin_rows(self, wr: np.ndarray, wp: np.ndarray, rows: slice) -> np.ndarray:
-        """Coordinates ``rows`` (x, y, z) of the skinned vertices. (T, J, 4), (T, J, 3) -> (T, V, len(rows))"""
+    def _blend(self, transforms: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """The one linear blend skinning: rows of per-joint transforms blended by the skin weights and applied
+        to the rest vertices. (T, J, R, 4) -> (T, R, V), ``sum_j w_vj (M_j[:, :3] scale v + M_j[:, 3])``"""
         if self.vertices is None:
             raise InvalidDataError(f"character {self.name!r} has no mesh to skin")
-        m = self.skinning_transforms(wr, wp)[:, :, rows]  # (T, J, R, 4)
-        t, j, r = m.shape[:3]
-        # Blend the joint transforms per vertex with one sparse product: (V, J) @ (J, T*R*4).
-        blended = (self.weight_matrix @ np.moveaxis(m, 1, 0).reshape(j, t * r * 4)).reshape(-1, t, r, 4)
-        # Homogeneous vertices, and a contraction order numpy picks (5x faster than the default einsum).
-        homogeneous = np.concatenate([self.vertices, np.ones((len(self.vertices), 1))], axis=1)
-        return np.einsum("vtij,vj->tvi", blended, homogeneous, optimize=True)
+        weights_t, v = self._skin_operands
+        t, j, r = transforms.shape[:3]
+        # One sparse product for every frame and row: (V, J) @ (J, T*R*4), then component-major rows.
+        coeff = np.moveaxis(transforms, 1, 0).reshape(j, t * r * 4)
+        blended = np.asarray((weights_t.T @ coeff).T, order="C").reshape(t, r, 4, -1)
+        out = blended[:, :, 0] * v[0]
+        out += blended[:, :, 1] * v[1]
+        out += blended[:, :, 2] * v[2]
+        if scale != 1.0:
+            out *= scale
+        out += blended[:, :, 3]
+        return out
 
     def dominant_joints(self) -> np.ndarray:
         """The joint with the largest skin weight for each vertex. (V,) int"""

@@ -38,7 +38,7 @@ def test_points_match_fk_and_skin(setup, variable):
     scale = 0.5
     pose = FramePose(ch.skeleton, rot, root, None, np.array(variable), scale)
     rr, rp = ch.skeleton.rest_pose
-    verts = pose.vertex_points(ch.skin_joints, ch.skin_weights, ch.vertices, rr, rp, scale)
+    verts = pose.vertex_points(ch, np.arange(ch.num_vertices))
     joints = pose.joint_points()
     delta = np.random.default_rng(2).normal(0, 0.4, (len(variable), 3))
     state = pose.forward(delta)
@@ -56,7 +56,7 @@ def test_torque_gradient_matches_central_differences(setup):
     scale = 0.5
     pose = FramePose(ch.skeleton, rot, root, None, variable, scale)
     rr, rp = ch.skeleton.rest_pose
-    verts = pose.vertex_points(ch.skin_joints, ch.skin_weights, ch.vertices, rr, rp, scale)
+    verts = pose.vertex_points(ch, np.arange(ch.num_vertices))
     joints = pose.joint_points()
     rng = np.random.default_rng(3)
     gv = rng.normal(size=(ch.num_vertices, 3))

@@ -74,7 +74,7 @@ def fie_per_frame(motion: Motion, character, model=None, **model_options) -> np.
             which says which pairs are penalised.
     """
     from .collision.detect import CollisionModel
-    from .collision.optimizer import frame_collisions
+    from .collision.report import frame_collisions
 
     if model is None:
         model = CollisionModel(character, **model_options)

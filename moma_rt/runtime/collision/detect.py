@@ -56,7 +56,6 @@ class CollisionModel:
     Attributes:
         faces: the character's faces. (F, 3)
         face_joint: dominant joint per face. (F,)
-        face_part: part id per face. (F,)
         allowed: joint pairs that may be penalised. (J, J) bool
         rest_pairs: face pairs never penalised because they touch at rest or share a vertex, as sorted keys
             ``i * F + j`` with ``i < j``. (R,) int64
@@ -78,8 +77,6 @@ class CollisionModel:
         self.height = character.height()
         self.joint_groups = normalise_groups(skel, joint_groups)
         self.face_joint = face_joints(character)
-        self.face_part = self.joint_groups[self.face_joint]
-        self.num_parts = int(self.joint_groups.max()) + 1
         self.allowed = allowed_joint_pairs(skel, self.joint_groups, neighbour_hops, excluded_pairs)
         # The broad phase works on joints ("units"): faces sorted by joint, so a joint's faces are the slice
         # order[unit_start[j]:unit_start[j + 1]].

@@ -88,6 +88,7 @@ class FramePose:
             wr, wp = base_world
         self.base_rot = quat.to_matrix(wr)        # (J, 3, 3)
         self.base_pos = wp * scale                # (J, 3)
+        self.scale = scale
         slot = np.full(nj, -1, dtype=np.int64)
         slot[self.variable] = np.arange(nv)
         parents = skeleton.parents
@@ -137,10 +138,6 @@ class FramePose:
         return (np.concatenate([rot, np.eye(3)[None]], axis=0),
                 np.concatenate([pos, np.zeros((1, 3))], axis=0))
 
-    @property
-    def num_variables(self) -> int:
-        return 3 * self.variable.shape[0]
-
     def forward(self, delta: np.ndarray) -> dict[str, np.ndarray]:
         """World rotations and positions of the variable joints (plus the fixed anchor) under ``delta``.
 
@@ -186,16 +183,16 @@ class FramePose:
         nj = self.skeleton.num_joints
         return PointSet(self, np.arange(nj), self.anchor, self.anchor_pos, np.ones(nj), nj)
 
-    def vertex_points(self, skin_joints: np.ndarray, skin_weights: np.ndarray, rest_vertices: np.ndarray,
-                      rest_rot: np.ndarray, rest_pos: np.ndarray, scale: float = 1.0) -> "PointSet":
-        """Skinned vertices as a :class:`PointSet`.
+    def vertex_points(self, character, vertex_ids: np.ndarray) -> "PointSet":
+        """Skinned vertices of ``character`` as a :class:`PointSet` (the character's own rest-to-posed joint
+        transforms, relative to the anchors).
 
         Args:
-            skin_joints, skin_weights: influences of the vertices. (S, K)
-            rest_vertices: the vertices in the rest pose (unscaled). (S, 3)
-            rest_rot, rest_pos: rest world rotations (J, 4) and positions (J, 3) of the skeleton (unscaled).
-            scale: as in the constructor.
+            character: the skinned character whose skeleton this frame poses.
+            vertex_ids: the mesh vertices wanted. (S,)
         """
+        vertex_ids = np.asarray(vertex_ids, dtype=np.int64)
+        skin_joints, skin_weights = character.skin_joints[vertex_ids], character.skin_weights[vertex_ids]
         s, k = skin_joints.shape
         nv = self.variable.shape[0]
         jn = skin_joints.reshape(-1)
@@ -204,9 +201,8 @@ class FramePose:
         vid = np.repeat(np.arange(s), k)[keep]
         jn, wt = jn[keep], wt[keep]
         # The influence's posed point at delta = 0, then expressed in its anchor's frame.
-        rr = quat.to_matrix(rest_rot)[jn]
-        local = np.einsum("nji,nj->ni", rr, (rest_vertices[vid] - rest_pos[jn]) * scale)
-        y0 = np.einsum("nij,nj->ni", self.base_rot[jn], local) + self.base_pos[jn]
+        m = character.joint_transforms(self.base_rot, self.base_pos, self.scale)[jn]
+        y0 = np.einsum("nij,nj->ni", m[:, :, :3], character.vertices[vertex_ids][vid] * self.scale) + m[:, :, 3]
         a = self.anchor[jn]
         w_ext, p_ext = self._extended(self.base_rot[self.variable], self.base_pos[self.variable])
         z = np.einsum("nji,nj->ni", w_ext[a], y0 - p_ext[a])

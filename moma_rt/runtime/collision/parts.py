@@ -25,6 +25,23 @@ def default_variable_joints(skeleton: Skeleton) -> np.ndarray:
     return np.flatnonzero(has_child & not_finger)
 
 
+def separable_joint_pairs(skeleton: Skeleton, variable: np.ndarray | None) -> np.ndarray:
+    """(J, J) bool: True when some variable joint moves one joint relative to the other, i.e. their
+    nearest variable ancestors-or-self differ. All True when ``variable`` is None."""
+    nj = skeleton.num_joints
+    if variable is None:
+        return np.ones((nj, nj), dtype=bool)
+    is_var = np.zeros(nj, dtype=bool)
+    is_var[np.asarray(variable, dtype=np.int64)] = True
+    anchor = np.full(nj, -1, dtype=np.int64)
+    for k in range(nj):
+        if is_var[k]:
+            anchor[k] = k
+        elif skeleton.parents[k] >= 0:
+            anchor[k] = anchor[skeleton.parents[k]]
+    return anchor[:, None] != anchor[None, :]
+
+
 def hand_groups(skeleton: Skeleton) -> np.ndarray:
     """Part per joint with every finger joint in the part of its hand (nearest non-finger ancestor) and
     every other joint its own part. (J,) int

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .parts import separable_joint_pairs
+
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     # np.cross is slow on small batches; this is the same product for (..., 3) arrays.
@@ -95,44 +97,6 @@ def receiver_backward(fr: dict[str, np.ndarray], g_centre: np.ndarray, g_normal:
     g_w = g_w + _cross(g_big_n, u)
     g_a = g_centre - g_u - g_w
     return g_a, g_u, g_w
-
-
-def field_terms(v: np.ndarray, centre: np.ndarray, normal: np.ndarray, radius: np.ndarray,
-                sigma: float, need_grad: bool = True):
-    """phi of intruder points against receiver frames, and the gradient pieces of ``sum phi^2``.
-
-    Args:
-        v: intruder points. (E, 3)
-        centre, normal, radius: the receiver of each point. (E, 3), (E, 3), (E,)
-        sigma: cone height.
-
-    Returns:
-        phi (E,), and when ``need_grad`` the gradients of ``sum phi^2`` on v, centre, normal, radius
-        ((E, 3), (E, 3), (E, 3), (E,)), else None.
-    """
-    e = v - centre
-    h = _dot(e, normal)
-    rad = e - h[:, None] * normal
-    rl = np.sqrt(_dot(rad, rad))
-    s = 1.0 - h / sigma
-    inside_cone = s > 0.0
-    denom = radius * np.where(inside_cone, s, 1.0)
-    d = rl / denom
-    active = inside_cone & (d < 1.0)
-    ps, dps = psi(h, sigma)
-    phi = np.where(active, (1.0 - d) * ps, 0.0)
-    if not need_grad:
-        return phi, None
-    g_phi = 2.0 * phi
-    g_d = -g_phi * ps
-    g_h = g_phi * (1.0 - d) * dps + g_d * d / (np.where(inside_cone, s, 1.0) * sigma)
-    g_rl = g_d / denom
-    g_radius = -g_d * d / radius
-    g_rad = (g_rl / np.maximum(rl, 1e-300))[:, None] * rad
-    g_h = g_h - _dot(g_rad, normal)
-    g_e = g_rad + g_h[:, None] * normal
-    g_normal = -h[:, None] * g_rad + g_h[:, None] * e
-    return phi, (g_e, -g_e, g_normal, g_radius)
 
 
 def pair_penalty(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray, sigma: float,
@@ -212,7 +176,7 @@ class PenaltyPlan:
         return xi, g
 
     def _evaluate_t(self, xt: np.ndarray, sigma: float, need_grad: bool) -> tuple[float, np.ndarray | None]:
-        """The same computation as :func:`receiver_frames`, :func:`field_terms` and
+        """The same computation as :func:`receiver_frames`, the field of :func:`psi` and
         :func:`receiver_backward`, on component-major (3, N) arrays: every operation then runs on
         contiguous rows, about twice as fast as on (N, 3) arrays at these sizes."""
         rc = self.receiver_corners_t
@@ -323,3 +287,58 @@ def _scatter(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     for k in range(3):
         out[:, k] = np.bincount(index, weights=values[:, k], minlength=size)
     return out
+
+
+class FaceObjective:
+    """The face-based penalty of the optimizer: conic fields on both faces of each pair in its pair set.
+
+    The pair set is chosen by ``pair_set``: "colliding" is the intersecting pairs only, literally;
+    "near" (default) adds every box-overlapping pair of the joint pairs that collide. With the colliding
+    pairs alone the solver slides the surfaces sideways out of the narrow cones into intersections of
+    faces the set does not hold (measured: re-detection after a solve found as many pairs as before, all
+    of them new); the near pairs cover the contact region, so the only way out is apart.
+
+    Args:
+        model: the character's ``CollisionModel``.
+        sigma: cone height, a fraction of the height.
+        pair_set: "near" or "colliding" (validated by the optimizer's settings).
+        variable: the variable joints; pairs no variable can separate are left out. (n,) or None
+        reach: field evaluations whose vertex is farther than ``reach * sigma`` from its receiver's cone
+            at detection are left out (None keeps all).
+    """
+
+    def __init__(self, model, sigma: float, pair_set: str = "near", variable: np.ndarray | None = None,
+                 reach: float | None = 0.5) -> None:
+        self.model = model
+        self.separable = separable_joint_pairs(model.character.skeleton, variable)
+        self.sigma = sigma
+        self.pair_set = pair_set
+        self.normaliser = float(model.num_faces)
+        self.reach = None if reach is None else reach * sigma
+
+    def detect(self, vertices: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """The penalty pairs at ``vertices`` (P, 2), the number of colliding pairs the variables can
+        separate, and the number of all penalised colliding pairs."""
+        return self.select(*self.model.detect(vertices), vertices)
+
+    def select(self, cand: np.ndarray, hit: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """:meth:`detect` from a detection already made (``CollisionModel.detect``'s candidates and hits)."""
+        total = int(np.count_nonzero(hit))
+        fj = self.model.face_joint
+        # Pairs that move rigidly together under the variables cannot be separated: leave them out.
+        movable = self.separable[fj[cand[:, 0]], fj[cand[:, 1]]]
+        cand, hit = cand[movable], hit[movable]
+        count = int(np.count_nonzero(hit))
+        if self.pair_set == "colliding" or count == 0:
+            return cand[hit], count, total
+        g = self.model.num_units
+        part = self.model.face_unit
+        key = part[cand[:, 0]] * g + part[cand[:, 1]]
+        near = np.isin(key, np.unique(key[hit]))
+        return cand[near], count, total
+
+    def plan(self, pairs: np.ndarray, vertices: np.ndarray | None = None) -> PenaltyPlan:
+        return PenaltyPlan(self.model.faces, pairs, vertices, self.sigma, self.reach)
+
+    def evaluate(self, plan: PenaltyPlan, points: np.ndarray, need_grad: bool = True):
+        return plan.evaluate(points, self.sigma, need_grad, local=True)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .detect import CollisionModel
+from .parts import separable_joint_pairs
 from .penalty import _dot, _scatter, receiver_backward, receiver_frames
 
 
@@ -83,8 +84,6 @@ class VertexObjective:
     """The per-vertex penalty (see the module docstring) with the optimizer's objective interface."""
 
     def __init__(self, model: CollisionModel, sigma: float, variable: np.ndarray | None = None) -> None:
-        from .optimizer import separable_joint_pairs
-
         self.model = model
         self.sigma = sigma
         self.separable = separable_joint_pairs(model.character.skeleton, variable)

@@ -1,0 +1,103 @@
+"""The optimizer's settings: one frozen dataclass owns λ and every default, and validates them once."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+from ...errors import InvalidDataError
+
+DEFAULT_LAMBDA = 0.7  # the paper's best
+
+
+@dataclass(frozen=True)
+class OptimizerSettings:
+    """How :func:`~moma_rt.runtime.collision.optimize_collisions` repairs a motion.
+
+    Lengths are fractions of the character's height, angles radians.
+
+    Attributes:
+        lam: weight of the penalty against the joint-position terms, in (0, 1).
+        method: "face" (conic field on face pairs) or "vertex" (the per-vertex baseline).
+        sigma: cone height of the field.
+        pair_set: which pairs the face penalty holds: "near" (every box-overlapping pair of the joint pairs
+            that collide) or "colliding" (the intersecting pairs only).
+        reach: field evaluations whose vertex is farther than ``reach * sigma`` from its receiver's cone at
+            detection are left out of a solve (None keeps all).
+        max_iter: L-BFGS-B iterations of one window solve at most.
+        max_angle: bound on each component of a rotation increment.
+        step_bound: trust region of one solve: each component moves at most this far from where it starts.
+        redetect: solves per window at most (three times as many on the first window, which starts cold).
+        pair_tolerance: after a window's first solve, stop once no frame has more than this many pairs.
+        window: frames solved jointly (at the solve rate).
+        overlap: frames of a window solved again by the next one (the look-ahead that lets a correction
+            ramp in before a contact begins).
+        solve_fps: sources faster than 1.5x this rate are solved on every k-th frame (k = round(fps /
+            solve_fps)) and the corrections interpolated (a cubic spline) in between.
+        velocity_weight, acceleration_weight: weights of the first and second differences over time of each
+            frame's correction (joint positions minus the reference's), against the MSE term.
+        foot_weight: weight of the displacement of planted feet (height above their lowest point in the clip
+            below ``contact_height``), against the MSE term.
+        contact_height: the foot-contact threshold.
+        measure: report the input's and the output's collisions per frame (False: zeros).
+    """
+
+    lam: float = DEFAULT_LAMBDA
+    method: str = "face"
+    sigma: float = 0.01
+    pair_set: str = "near"
+    reach: float | None = 0.5
+    max_iter: int = 15
+    max_angle: float = 0.35
+    step_bound: float = 0.1
+    redetect: int = 2
+    pair_tolerance: int = 2
+    window: int = 8
+    overlap: int = 3
+    solve_fps: float = 30.0
+    velocity_weight: float = 2.0
+    acceleration_weight: float = 20.0
+    foot_weight: float = 50.0
+    contact_height: float = 0.03
+    measure: bool = True
+
+    def __post_init__(self) -> None:
+        def bad(name: str, rule: str) -> InvalidDataError:
+            return InvalidDataError(f"optimizer setting {name} must be {rule}, got {getattr(self, name)!r}")
+
+        if not (isinstance(self.lam, (int, float)) and 0.0 < self.lam < 1.0):
+            raise bad("lam", "in (0, 1)")
+        if self.method not in ("face", "vertex"):
+            raise bad("method", "'face' or 'vertex'")
+        if self.pair_set not in ("near", "colliding"):
+            raise bad("pair_set", "'near' or 'colliding'")
+        for name in ("sigma", "max_angle", "step_bound", "solve_fps"):
+            if not getattr(self, name) > 0:
+                raise bad(name, "positive")
+        for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height"):
+            if not getattr(self, name) >= 0:
+                raise bad(name, "0 or more")
+        if self.reach is not None and not self.reach > 0:
+            raise bad("reach", "positive or None")
+        for name in ("max_iter", "window"):
+            if int(getattr(self, name)) < 1:
+                raise bad(name, "1 or more")
+        for name in ("redetect", "pair_tolerance"):
+            if int(getattr(self, name)) < 0:
+                raise bad(name, "0 or more")
+        if not 0 <= int(self.overlap) < int(self.window):
+            raise bad("overlap", f"in [0, window = {self.window})")
+
+    @classmethod
+    def from_options(cls, base: "OptimizerSettings | None" = None, **options) -> "OptimizerSettings":
+        """``base`` (default the defaults) with ``options`` replaced; an unknown name is an error."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise InvalidDataError(f"unknown optimizer setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        base = cls() if base is None else base
+        return replace(base, **options) if options else base
+
+    def step(self, fps: float) -> int:
+        """Frames between solved frames for a clip at ``fps``."""
+        ratio = float(fps) / self.solve_fps
+        return max(1, int(round(ratio))) if ratio > 1.5 else 1
