@@ -243,13 +243,13 @@ def format_row(r, old=None) -> str:
             f"{r['iterations']:.1f} | {r['detections']:.2f} | {r['kept']} | {r['load']:.1f} |")
 
 
-def lambda_sweep(lams, frames, cache, options):
+def lambda_sweep(lams, frames, cache, options, methods=("face", "vertex")):
     target, source, clip = SWEEP_CASE
     character = load(target, cache)
     motion, src, label = make_input(target, source, clip, frames, cache)
     model, variable = product_model(character, cache)
     points = []
-    for method in ("face", "vertex"):
+    for method in methods:
         for lam in lams:
             out, rep = optimize_collisions(motion, character, method=method, model=model, lam=lam,
                                            variable_joints=variable, **options)
@@ -271,12 +271,15 @@ def plot(sweep, rows, out_dir: Path) -> list[Path]:
 
     written = []
     fig, ax = plt.subplots(figsize=(5.5, 4.0))
-    for method, marker in (("face", "o"), ("vertex", "s")):
+    for method, marker, side in (("face", "o", 1), ("vertex", "s", -1)):
         pts = [p for p in sweep["points"] if p["method"] == method]
         ax.plot([p["fie_after"] for p in pts], [p["mse_vs_input"] for p in pts], marker=marker, label=method)
-        for p in pts:
-            ax.annotate(f"{p['lam']:.1f}", (p["fie_after"], p["mse_vs_input"]), textcoords="offset points",
-                        xytext=(4, 4), fontsize=8)
+        for i, p in enumerate(pts):
+            # Labels alternate above and below their point, face to the right, vertex to the left, so
+            # neighbouring points do not overlap.
+            dy = 6 if i % 2 == 0 else -12
+            ax.annotate(f"λ={p['lam']:.1f}", (p["fie_after"], p["mse_vs_input"]), textcoords="offset points",
+                        xytext=(6 * side, dy), ha="left" if side > 0 else "right", fontsize=7)
     ax.set_xlabel("FIE after (% of faces)")
     ax.set_ylabel("MSE vs input (height-normalised)")
     ax.set_title(f"lambda sweep, {sweep['case']}", fontsize=9)
@@ -385,6 +388,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=None, help="frames per case at 30 fps (default 60, quick 12)")
     ap.add_argument("--out", type=Path, default=None, help="write collision_results.md/.json and PNGs here")
     ap.add_argument("--no-sweep", action="store_true")
+    ap.add_argument("--sweep-methods", default="face,vertex")
     ap.add_argument("--methods", default="face")
     ap.add_argument("--cases", default=None, help="comma-separated case numbers (0-based) of CASES")
     ap.add_argument("--low-lambda", type=float, default=None, help="also run the face method at this lambda")
@@ -440,7 +444,7 @@ def main(argv=None) -> int:
         lams = (0.3, 0.5, 0.7, 0.9) if args.quick else (0.1, 0.3, 0.5, 0.7, 0.9)
         if args.lams:
             lams = tuple(float(v) for v in args.lams.split(","))
-        sweep = lambda_sweep(lams, frames, cache, options)
+        sweep = lambda_sweep(lams, frames, cache, options, methods=args.sweep_methods.split(","))
     print(f"total {time.perf_counter() - start:.1f} s; load average at end: {os.getloadavg()}; "
           f"numpy fp32 matmul {matmul_gflops():.0f} GFLOP/s")
     if args.out is not None:

@@ -12,8 +12,7 @@ import pytest
 import moma_rt
 from moma_rt.runtime import retargeter as rtg
 from moma_rt.runtime.collision import CollisionModel, frame_collisions, optimize_collisions
-from moma_rt.runtime.collision import optimizer
-from moma_rt.runtime.collision.optimizer import KEPT_INPUT, KEPT_SOLVED, KEPT_UNSMOOTHED
+from moma_rt.runtime.collision.report import KEPT_INPUT
 
 pytestmark = pytest.mark.real_data
 
@@ -35,15 +34,11 @@ def _girl_case(path: str):
 
 
 @lru_cache(maxsize=None)
-def _girl_runs(path: str, blends: tuple = optimizer.SMOOTH_BLENDS):
+def _girl_runs(path: str):
     girl, _, copied, rig, unfiltered = _girl_case(path)
     options = dict(model=unfiltered, variable_joints=rtg.variable_joints(rig))
-    default, optimizer.SMOOTH_BLENDS = optimizer.SMOOTH_BLENDS, blends
-    try:
-        smoothed = optimize_collisions(copied, girl, **options)
-        unsmoothed = optimize_collisions(copied, girl, smooth_frames=0, **options)
-    finally:
-        optimizer.SMOOTH_BLENDS = default
+    smoothed = optimize_collisions(copied, girl, **options)
+    unsmoothed = optimize_collisions(copied, girl, smooth_frames=0, **options)
     return smoothed, unsmoothed
 
 
@@ -70,17 +65,13 @@ def test_no_frame_comes_back_with_more_pairs_than_it_was_given(data):
         assert np.any(rep.kept != KEPT_INPUT)
 
 
-def test_smoothing_that_brings_collisions_back_falls_back_to_the_unsmoothed_frame(data):
-    # Without the intermediate blends a frame whose smoothed version fails goes straight to its result.
-    (out, rep), (plain, plain_rep) = _girl_runs(str(data / GIRL), ())
-    assert np.all(rep.collisions_after <= rep.collisions_before)
-    fell_back = rep.kept == KEPT_UNSMOOTHED
-    assert np.any(fell_back)
-    # The per-frame solves do not depend on the smoothing: a frame that fell back is the unsmoothed run's.
-    assert np.array_equal(out.rotations[fell_back], plain.rotations[fell_back])
-    assert np.all(plain_rep.kept[fell_back] == KEPT_SOLVED)
-    smoothed = rep.kept == KEPT_SOLVED
-    assert np.any(smoothed) and not np.allclose(out.rotations[smoothed], plain.rotations[smoothed])
+def test_root_stays_and_planted_feet_do_not_slide(data):
+    from moma_rt.runtime.metrics import foot_skate
+
+    girl, _, copied, _, _ = _girl_case(str(data / GIRL))
+    for out, rep in _girl_runs(str(data / GIRL)):
+        assert np.array_equal(out.root_positions, copied.root_positions)
+        assert foot_skate(out, height=girl.height()) <= 1.05 * foot_skate(copied, height=girl.height()) + 1e-9
 
 
 def _pairs(model, character, motion):

@@ -87,3 +87,40 @@ def test_no_variable_joints_leaves_the_motion_as_it_is(chain):
         optimize_collisions(m, chain, variable_joints=["no_such_joint"])
     with pytest.raises(InvalidDataError):
         optimize_collisions(m, chain, variable_joints=[99])
+
+
+def test_one_settings_object_owns_lambda(chain):
+    from moma_rt.runtime.collision import DEFAULT_LAMBDA, OptimizerSettings
+
+    m = bend_motion(chain, [60.0, 65.0])
+    _, rep = optimize_collisions(m, chain, lam=0.4)
+    assert rep.lam == 0.4 and rep.settings.lam == 0.4 and rep.summary()["lam"] == 0.4
+    _, rep = optimize_collisions(m, chain, settings=OptimizerSettings(lam=0.3), window=4, overlap=1)
+    assert rep.lam == 0.3 and rep.settings.window == 4
+    assert OptimizerSettings().lam == DEFAULT_LAMBDA
+    for bad in (dict(lam=0.0), dict(window=0), dict(overlap=8), dict(sigma=-1.0), dict(no_such=1)):
+        with pytest.raises(InvalidDataError):
+            optimize_collisions(m, chain, **bad)
+
+
+def test_retargeter_optimizer_options_cannot_override_lambda():
+    import moma_rt
+    from moma_rt.errors import MomaError
+
+    with pytest.raises(MomaError):
+        moma_rt.Retargeter().retarget(bend_motion(capsule_chain(num_bones=3), [10.0]), capsule_chain(num_bones=3),
+                                      method="copy", lam=0.7, optimizer_options={"lam": 0.2})
+
+
+def test_fast_source_is_solved_at_the_model_rate_and_interpolated(chain):
+    from dataclasses import replace
+
+    angles = np.concatenate([np.linspace(50, 72, 12), np.linspace(72, 50, 12)])
+    m = replace(bend_motion(chain, angles), fps=120.0)
+    out, rep = optimize_collisions(m, chain)
+    assert rep.settings.step(m.fps) == 4
+    assert np.all(rep.collisions_after <= rep.collisions_before)
+    assert rep.collisions_after.sum() < rep.collisions_before.sum()
+    # Frames between the solved ones were interpolated (every frame moved, not only every 4th).
+    moved = np.any(np.abs(out.rotations - m.rotations) > 1e-9, axis=(1, 2))
+    assert moved[1:4].any() and np.array_equal(out.root_positions, m.root_positions)

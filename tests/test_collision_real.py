@@ -10,7 +10,9 @@ import pytest
 
 import moma_rt
 from moma_rt.runtime.collision import CollisionModel, optimize_collisions
-from moma_rt.runtime.collision.optimizer import frame_objective
+from scipy.optimize import check_grad
+
+from moma_rt.runtime.collision.optimizer import window_objective_at
 from moma_rt.runtime.collision.parts import hand_groups
 from moma_rt.runtime.metrics import mse
 
@@ -109,13 +111,14 @@ def test_detected_pairs_agree_with_fcl(data):
 @pytest.mark.parametrize("rel,clip,frame", [("mixamo/Xbot.glb", "walk", 1), ("mixamo/Soldier.glb", "Walk", 3),
                                             ("khronos/CesiumMan.gltf", "clip0", 13)])
 def test_objective_gradient_central_differences(data, rel, clip, frame):
+    # One frame with a history of two committed corrections: penalty, MSE, foot, velocity and acceleration.
     path = str(data / "characters" / rel)
     c = _character(path)
     m = _motion(path, clip)
     model = _model(path)
-    temporal = np.random.default_rng(1).normal(0, 0.01, (c.skeleton.num_joints, 3))
-    fun, n, pairs = frame_objective(m, c, frame, model=model, temporal=temporal)
-    assert pairs.shape[0] > 0
+    history = np.random.default_rng(1).normal(0, 0.01, (2, c.skeleton.num_joints, 3))
+    fun, n, pairs = window_objective_at(m, c, frame, model=model, history=history)
+    assert pairs[0].shape[0] > 0
     rng = np.random.default_rng(2)
     x0 = rng.normal(0, 0.02, 3 * n)
     f0, g = fun(x0)
@@ -124,10 +127,29 @@ def test_objective_gradient_central_differences(data, rel, clip, frame):
     assert np.linalg.norm(num - g) / np.linalg.norm(num) < 1e-4
 
 
+def test_window_objective_gradient_check_grad(data):
+    # A window of three frames solved jointly: the temporal terms couple the frames' increments.
+    path = str(data / "characters/mixamo/Xbot.glb")
+    c = _character(path)
+    m = _motion(path, "walk")
+    history = np.random.default_rng(4).normal(0, 0.01, (1, c.skeleton.num_joints, 3))
+    fun, n, pairs = window_objective_at(m, c, 1, 3, model=_model(path), history=history,
+                                        velocity_weight=3.0, acceleration_weight=30.0)
+    assert any(p is not None and p.shape[0] > 0 for p in pairs)
+    x0 = np.random.default_rng(5).normal(0, 0.02, 9 * n)
+    err = check_grad(lambda x: fun(x)[0], lambda x: fun(x)[1], x0, epsilon=1e-7)
+    assert err / np.linalg.norm(fun(x0)[1]) < 1e-4
+    # The temporal terms do couple the frames: moving frame 0 changes the gradient of frame 2.
+    g = fun(x0)[1].reshape(3, -1)
+    x1 = x0.copy()
+    x1[:3] += 0.05
+    assert not np.allclose(fun(x1)[1].reshape(3, -1)[2], g[2])
+
+
 def test_vertex_objective_gradient(data):
     path = str(data / "characters/mixamo/Xbot.glb")
     c = _character(path)
-    fun, n, pairs = frame_objective(_motion(path, "walk"), c, 1, model=_model(path), method="vertex")
+    fun, n, pairs = window_objective_at(_motion(path, "walk"), c, 1, model=_model(path), method="vertex")
     rng = np.random.default_rng(3)
     x0 = rng.normal(0, 0.01, 3 * n)
     _, g = fun(x0)
@@ -147,7 +169,8 @@ def test_optimizer_removes_most_collisions_on_a_real_walk(data):
     assert np.array_equal(out.root_positions, m.root_positions)
     assert rep.collisions_before.mean() > 50
     assert rep.fie_after.mean() < 0.5 * rep.fie_before.mean()
-    assert mse(out, m, c.height()) < 1e-3
+    # The temporal terms trade a little displacement for smoothness (window solver: 1.1e-3, per-frame: < 1e-3).
+    assert mse(out, m, c.height()) < 1.5e-3
     # Joints that are not variable keep their input rotations (fingers, leaves).
     fingers = [j for j, n in enumerate(c.skeleton.names) if "Index" in n]
     assert np.allclose(out.rotations[:, fingers], m.rotations[:, fingers])

@@ -129,12 +129,19 @@ class Retargeter:
             mapping: the target's slot mapping override: a JSON/TOML file, a dict or a SlotMapping.
             source_mapping: the same for the source.
             keep_observed: observed slots keep their source rotation (default: what the model says).
-            optimizer_options: extra keyword arguments for ``optimize_collisions``.
+            optimizer_options: extra keyword arguments for ``optimize_collisions`` (``OptimizerSettings``
+                fields, or collision-model options); λ is ``lam``, not one of them.
         """
         if method not in METHODS:
             raise MomaError(f"method must be one of {METHODS}, got {method!r}")
-        if not 0.0 < lam < 1.0:
-            raise MomaError(f"lambda must lie in (0, 1), got {lam}")
+        options = dict(optimizer_options or {})
+        if optimize:
+            from .collision import OptimizerSettings
+
+            if "lam" in options:
+                raise MomaError("optimizer_options must not set lam; pass lam= to retarget")
+            names = set(OptimizerSettings.__dataclass_fields__)
+            settings = OptimizerSettings.from_options(lam=lam, **{k: options.pop(k) for k in list(options) if k in names})
         times: dict[str, float] = {}
         t0 = time.perf_counter()
         motion = source if isinstance(source, Motion) else load_motion(source, clip=clip)
@@ -178,10 +185,10 @@ class Retargeter:
             report["keep_observed"] = keep
         if optimize and character.has_mesh:
             t3 = time.perf_counter()
-            out, creport = self._optimize(out, character, tgt_rig, lam, optimizer_options or {})
+            out, creport = self._optimize(out, character, tgt_rig, settings, options)
             times["optimize"] = time.perf_counter() - t3
             report["optimizer"] = creport.summary()
-            report["optimizer"]["lambda"] = lam
+            report["optimizer"]["lambda"] = creport.lam
         else:
             report["optimizer"] = None if not optimize else "skipped: the target has no mesh"
         times["total"] = time.perf_counter() - t0
@@ -260,10 +267,10 @@ class Retargeter:
             self._collision_models = {key: cached}  # one target at a time is the common case
         return cached[1]
 
-    def _optimize(self, motion: Motion, character: Character, rig: CanonicalRig, lam: float, options: dict):
+    def _optimize(self, motion: Motion, character: Character, rig: CanonicalRig, settings, options: dict):
         from .collision import optimize_collisions
 
-        kwargs = dict(lam=lam, variable_joints=variable_joints(rig))
+        kwargs = dict(settings=settings, variable_joints=variable_joints(rig))
         kwargs.update(options)
         if not any(k in kwargs for k in ("joint_groups", "rest_pose", "excluded_pairs", "model")):
             kwargs["model"] = self.collision_model(character, rig)

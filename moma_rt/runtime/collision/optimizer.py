@@ -18,6 +18,7 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
+from scipy.ndimage import gaussian_filter1d
 
 from ...character import Character
 from ...errors import InvalidDataError
@@ -176,11 +177,23 @@ def _all_frames(solver: WindowSolver, nt: int):
     after = np.zeros(nt, dtype=np.int64)
     fie = np.zeros(nt)
     delta[keys], kept[keys], after[keys], fie[keys] = solver.delta, solver.kept, solver.count, solver.fie
+    counter = solver.counter
+    smooth = solver.settings.smooth_frames
+    if smooth > 0 and keys.shape[0] > 1 and np.any(solver.delta):
+        # A short Gaussian over the key frames on top of the temporal terms, kept where it brings no pairs
+        # back (more than the solved frame had, or than the input).
+        smoothed = gaussian_filter1d(solver.delta, smooth, axis=0, mode="nearest")
+        for k, t in enumerate(keys.tolist()):
+            if kept[t] == KEPT_INPUT or np.array_equal(smoothed[k], delta[t]):
+                continue
+            n, f = counter.count(t, counter.rotations(t, smoothed[k]))
+            solver.detections[t] += 1
+            if n <= after[t]:
+                delta[t], after[t], fie[t] = smoothed[k], n, f
     between = np.setdiff1d(np.arange(nt), keys)
     if between.size == 0:
         return delta, kept, after, fie
-    delta[between] = CubicSpline(keys, solver.delta, axis=0)(between) if keys.shape[0] > 1 else solver.delta[0]
-    counter = solver.counter
+    delta[between] = CubicSpline(keys, delta[keys], axis=0)(between) if keys.shape[0] > 1 else delta[keys[0]]
     for t in between.tolist():
         if not np.any(delta[t]):
             continue

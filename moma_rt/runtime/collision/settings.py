@@ -38,6 +38,10 @@ class OptimizerSettings:
         foot_weight: weight of the displacement of planted feet (height above their lowest point in the clip
             below ``contact_height``), against the MSE term.
         contact_height: the foot-contact threshold.
+        freeze_planted_legs: the variable joints between the root and a planted foot keep the input's
+            rotation in that frame (a hand against a thigh moves the arm, not the standing leg).
+        smooth_frames: standard deviation, in key frames, of a Gaussian over time applied to the solved
+            increments before the guard (0 turns it off); a frame keeps it only where it brings no pairs back.
         measure: report the input's and the output's collisions per frame (False: zeros).
     """
 
@@ -58,6 +62,8 @@ class OptimizerSettings:
     acceleration_weight: float = 20.0
     foot_weight: float = 50.0
     contact_height: float = 0.03
+    freeze_planted_legs: bool = True
+    smooth_frames: float = 1.0
     measure: bool = True
 
     def __post_init__(self) -> None:
@@ -73,7 +79,7 @@ class OptimizerSettings:
         for name in ("sigma", "max_angle", "step_bound", "solve_fps"):
             if not getattr(self, name) > 0:
                 raise bad(name, "positive")
-        for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height"):
+        for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height", "smooth_frames"):
             if not getattr(self, name) >= 0:
                 raise bad(name, "0 or more")
         if self.reach is not None and not self.reach > 0:

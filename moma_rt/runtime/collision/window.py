@@ -167,6 +167,19 @@ class WindowSolver:
         self.settings = settings
         self.target = target
         self.planted = planted
+        # frozen[t, i]: variable joint i lies between the root and a foot planted in frame t.
+        variable = counter.variable
+        skel = counter.motion.skeleton
+        chain = np.zeros((planted.shape[1], variable.shape[0]), dtype=bool)
+        slot = {int(j): i for i, j in enumerate(variable)}
+        for foot in np.flatnonzero(planted.any(axis=0)).tolist():
+            j = foot
+            while j > 0:
+                if j in slot:
+                    chain[foot, slot[j]] = True
+                j = int(skel.parents[j])
+        self.frozen = (planted.astype(np.int64) @ chain.astype(np.int64)) > 0 if settings.freeze_planted_legs \
+            else np.zeros((planted.shape[0], variable.shape[0]), dtype=bool)
         self.keys = np.asarray(keys, dtype=np.int64)
         motion = counter.motion
         self.base_rot, base_pos = motion.fk()
@@ -270,6 +283,9 @@ class WindowSolver:
 
         lo = np.maximum(x0 - s.step_bound, -s.max_angle)
         hi = np.minimum(x0 + s.step_bound, s.max_angle)
+        # The legs of planted feet do not move: their increments stay where they are.
+        frozen = np.repeat(self.frozen[self.keys[ks]].reshape(-1), 3)
+        lo[frozen], hi[frozen] = x0[frozen], x0[frozen]
         res = minimize(scaled, x0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
                        options=dict(maxiter=s.max_iter, maxcor=10, ftol=_FTOL, gtol=_GTOL))
         self.delta[ks] = res.x.reshape(self.delta[ks].shape)

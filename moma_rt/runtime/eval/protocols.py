@@ -33,7 +33,7 @@ from ...errors import MomaError
 from ...motion import Motion, remove_joints
 from ...slots import SlotMapping, default_slots
 from .. import metrics
-from ..retargeter import Retargeter, joint_groups, variable_joints
+from ..retargeter import Retargeter, build_collision_model, variable_joints
 from ..session import ModelSession
 from .selection import CLASSES, CharacterRef, ClipRef, chain_of, classify_pair, pair_difference
 
@@ -105,12 +105,10 @@ class EvalContext:
 
     def collision_model(self, character: Character, rig: CanonicalRig):
         """The optimizer's collision model of a character: FIE of every row is measured with it."""
-        from ..collision import CollisionModel
-
         key = id(character)
         if key not in self._collision:
-            self._collision[key] = CollisionModel(character, joint_groups=joint_groups(rig),
-                                                  rest_pose=(rig.canonical_rest, rig.canonical_positions))
+            # The Retargeter's own collision model (bind-pose and canonical T-pose contacts filtered).
+            self._collision[key] = build_collision_model(character, rig)
         return self._collision[key]
 
 
