@@ -273,6 +273,8 @@ def plot(sweep, rows, out_dir: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(5.5, 4.0))
     for method, marker, side in (("face", "o", 1), ("vertex", "s", -1)):
         pts = [p for p in sweep["points"] if p["method"] == method]
+        if not pts:
+            continue
         ax.plot([p["fie_after"] for p in pts], [p["mse_vs_input"] for p in pts], marker=marker, label=method)
         for i, p in enumerate(pts):
             # Labels alternate above and below their point, face to the right, vertex to the left, so
