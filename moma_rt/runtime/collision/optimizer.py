@@ -18,7 +18,6 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.ndimage import gaussian_filter1d
 
 from ...character import Character
 from ...errors import InvalidDataError
@@ -28,10 +27,10 @@ from ._blas import single_thread_blas
 from .detect import CollisionModel
 from .parts import default_variable_joints
 from .penalty import FaceObjective
-from .report import KEPT_INPUT, KEPT_SOLVED, CollisionReport, FrameCounter, frame_collisions
+from .report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED, CollisionReport, FrameCounter, frame_collisions
 from .settings import OptimizerSettings
 from .vertex_baseline import VertexObjective
-from .window import WindowSolver, window_objective
+from .window import FALLBACK_SCALES, WindowSolver, window_objective
 
 __all__ = ["CollisionReport", "OptimizerSettings", "frame_collisions", "optimize_collisions", "window_objective_at"]
 
@@ -118,7 +117,8 @@ def _solver(motion, character, reference, settings, model, variable, keys) -> Wi
     # Root-aligned reference: the reference's pose moved onto the motion's root.
     target = (ref_pos - ref_pos[:, :1] + base_pos[:, :1]) * counter.scale
     planted = planted_feet(motion, model.height, settings.contact_height)
-    return WindowSolver(counter, make_objective(model, variable, settings), target, planted, keys, settings)
+    return WindowSolver(counter, make_objective(model, variable, settings), target, planted, keys,
+                        settings.solved())
 
 
 def _optimize(motion, character, reference, settings: OptimizerSettings, model, variable_joints,
@@ -178,18 +178,6 @@ def _all_frames(solver: WindowSolver, nt: int):
     fie = np.zeros(nt)
     delta[keys], kept[keys], after[keys], fie[keys] = solver.delta, solver.kept, solver.count, solver.fie
     counter = solver.counter
-    smooth = solver.settings.smooth_frames
-    if smooth > 0 and keys.shape[0] > 1 and np.any(solver.delta):
-        # A short Gaussian over the key frames on top of the temporal terms, kept where it brings no pairs
-        # back (more than the solved frame had, or than the input).
-        smoothed = gaussian_filter1d(solver.delta, smooth, axis=0, mode="nearest")
-        for k, t in enumerate(keys.tolist()):
-            if kept[t] == KEPT_INPUT or np.array_equal(smoothed[k], delta[t]):
-                continue
-            n, f = counter.count(t, counter.rotations(t, smoothed[k]))
-            solver.detections[t] += 1
-            if n <= after[t]:
-                delta[t], after[t], fie[t] = smoothed[k], n, f
     between = np.setdiff1d(np.arange(nt), keys)
     if between.size == 0:
         return delta, kept, after, fie
@@ -197,10 +185,14 @@ def _all_frames(solver: WindowSolver, nt: int):
     for t in between.tolist():
         if not np.any(delta[t]):
             continue
-        n, f = counter.count(t, counter.rotations(t, delta[t]))
-        solver.detections[t] += 1
-        if n == 0 or solver.input_has_at_least(t, n):
-            kept[t], after[t], fie[t] = KEPT_SOLVED, n, f
+        # The interpolated correction, else it scaled down (as the key frames' guard), else the input.
+        spline = delta[t].copy()
+        for code, scale in ((KEPT_SOLVED, 1.0),) + tuple((KEPT_CHECKED, a) for a in FALLBACK_SCALES):
+            n, f = counter.count(t, counter.rotations(t, scale * spline))
+            solver.detections[t] += 1
+            if n == 0 or solver.input_has_at_least(t, n):
+                delta[t], kept[t], after[t], fie[t] = scale * spline, code, n, f
+                break
         else:
             delta[t] = 0.0
     return delta, kept, after, fie
@@ -231,5 +223,5 @@ def window_objective_at(motion: Motion, character: Character, first: int, length
     frames = solver.prepare(ks)
     nj = character.skeleton.num_joints
     history = np.zeros((0, nj, 3)) if history is None else np.asarray(history, dtype=np.float64)
-    fun = window_objective(frames, history, solver.objective, settings)
+    fun = window_objective(frames, history, solver.objective, solver.settings)
     return fun, variable.shape[0], [solver.pairs[k] for k in ks.tolist()]

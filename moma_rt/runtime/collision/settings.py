@@ -42,6 +42,8 @@ class OptimizerSettings:
             rotation in that frame (a hand against a thigh moves the arm, not the standing leg).
         smooth_frames: standard deviation, in key frames, of a Gaussian over time applied to the solved
             increments before the guard (0 turns it off); a frame keeps it only where it brings no pairs back.
+        temporal: False solves every key frame on its own (``window`` 1, no overlap, no temporal terms, no
+            Gaussian), warm started from the frame before: the per-frame behaviour, faster, with more jerk.
         measure: report the input's and the output's collisions per frame (False: zeros).
     """
 
@@ -53,10 +55,10 @@ class OptimizerSettings:
     max_iter: int = 15
     max_angle: float = 0.35
     step_bound: float = 0.1
-    redetect: int = 2
+    redetect: int = 1
     pair_tolerance: int = 2
     window: int = 8
-    overlap: int = 3
+    overlap: int = 2
     solve_fps: float = 30.0
     velocity_weight: float = 2.0
     acceleration_weight: float = 20.0
@@ -64,6 +66,7 @@ class OptimizerSettings:
     contact_height: float = 0.03
     freeze_planted_legs: bool = True
     smooth_frames: float = 1.0
+    temporal: bool = True
     measure: bool = True
 
     def __post_init__(self) -> None:
@@ -102,6 +105,12 @@ class OptimizerSettings:
             raise InvalidDataError(f"unknown optimizer setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         base = cls() if base is None else base
         return replace(base, **options) if options else base
+
+    def solved(self) -> "OptimizerSettings":
+        """The settings the window solver runs with: these, or with ``temporal`` off the per-frame ones."""
+        if self.temporal:
+            return self
+        return replace(self, window=1, overlap=0, velocity_weight=0.0, acceleration_weight=0.0, smooth_frames=0.0)
 
     def step(self, fps: float) -> int:
         """Frames between solved frames for a clip at ``fps``."""

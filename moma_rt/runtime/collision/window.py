@@ -39,6 +39,10 @@ COLD_START_ROUNDS = 3
 # A frame restarts from its best candidate when a solve left more than WORSE_FACTOR times its pairs plus WORSE_MARGIN.
 WORSE_FACTOR = 1.5
 WORSE_MARGIN = 5
+# A committed frame's correction scaled down by these factors, tried before its best candidate and the input.
+FALLBACK_SCALES = (0.6, 0.3)
+# The smoothed correction is kept where it leaves at most this fraction of the frame's first pairs.
+SMOOTH_KEEP = 0.05
 _FTOL = 1e-6
 _GTOL = 1e-5
 
@@ -187,6 +191,7 @@ class WindowSolver:
         nk, nv = self.keys.shape[0], counter.variable.shape[0]
         self.delta = np.zeros((nk, nv, 3))
         self.best = np.zeros((nk, nv, 3))
+        self.solved = np.zeros((nk, nv, 3))     # the committed frames' increments as solved (before the guard)
         self.best_count = np.full(nk, np.iinfo(np.int64).max)
         self.found: list[Detection | None] = [None] * nk   # each key frame's latest detection
         self.pairs: list = [None] * nk      # each frame's pair set, the union of its detections
@@ -304,6 +309,9 @@ class WindowSolver:
         iters = evals = 0
         last_total = None
         for r in range(rounds + 1):
+            if r == rounds and r > 0:
+                # The commit verifies the committed frames; the next window detects its overlap frames.
+                break
             for k in ks.tolist():
                 self.detect(k)
             totals = np.array([self.found[k].total for k in ks])
@@ -325,20 +333,54 @@ class WindowSolver:
             iters, evals = iters + it, evals + ev
         return iters, evals
 
-    def commit(self, k: int) -> None:
-        """The guard on key frame ``k``: its correction, else its best checked candidate, else the input."""
-        t = int(self.keys[k])
+    def smoothed(self, k: int) -> np.ndarray:
+        """Key frame ``k``'s increments under a Gaussian over time (``smooth_frames`` key frames) of the solved
+        increments: the committed frames' as solved, the later ones' as they stand. (n, 3)"""
+        sd = self.settings.smooth_frames
+        reach = int(np.ceil(3.0 * sd))
+        ks = np.clip(np.arange(k - reach, k + reach + 1), 0, self.keys.shape[0] - 1)
+        w = np.exp(-0.5 * ((np.arange(-reach, reach + 1)) / sd) ** 2)
+        src = np.where((ks < k)[:, None, None], self.solved[ks], self.delta[ks])
+        return np.tensordot(w / w.sum(), src, axes=1)
+
+    def _try(self, k: int, d: np.ndarray) -> tuple[int, bool]:
+        """Detect key frame ``k`` at increments ``d`` -> its penalised pairs, and whether the guard takes it."""
+        self.delta[k] = d
         self.detect(k)
         total = self.found[k].total
-        if not np.any(self.delta[k]):
-            self.kept[k] = KEPT_INPUT
-        elif total == 0 or self.input_has_at_least(t, total):
-            self.kept[k] = KEPT_SOLVED
-        elif np.any(self.best[k]) and (self.best_count[k] == 0 or self.input_has_at_least(t, int(self.best_count[k]))):
-            self.delta[k], self.kept[k] = self.best[k], KEPT_CHECKED
-            self.detect(k)
-        else:
-            self.delta[k], self.kept[k] = 0.0, KEPT_INPUT
+        return total, total == 0 or self.input_has_at_least(int(self.keys[k]), total)
+
+    def commit(self, k: int) -> None:
+        """The guard on key frame ``k``. Candidates in order: the smoothed correction (if it keeps the pairs
+        removed), the solved one, the solved one scaled down (``FALLBACK_SCALES``: a frame that cannot keep its
+        whole correction keeps part of it, so it does not pop to the input), the best checked candidate, the
+        input. Each but the input is taken only with no more penalised pairs than the input frame."""
+        s = self.settings
+        raw = self.delta[k].copy()
+        self.solved[k] = raw
+        self.kept[k] = KEPT_INPUT
+        if np.any(raw):
+            tried = False
+            if s.smooth_frames > 0 and self.keys.shape[0] > 1:
+                soft = self.smoothed(k)
+                if not np.array_equal(soft, raw):
+                    total, ok = self._try(k, soft)
+                    limit = max(s.pair_tolerance, SMOOTH_KEEP * self.first_pairs[k])
+                    tried = ok and total <= limit
+            if tried:
+                self.kept[k] = KEPT_SOLVED
+            elif self._try(k, raw)[1]:
+                self.kept[k] = KEPT_SOLVED
+            else:
+                for a in FALLBACK_SCALES:
+                    if self._try(k, a * raw)[1]:
+                        self.kept[k] = KEPT_CHECKED
+                        break
+                else:
+                    if np.any(self.best[k]) and self._try(k, self.best[k].copy())[1]:
+                        self.kept[k] = KEPT_CHECKED
+        if self.kept[k] == KEPT_INPUT:
+            self.delta[k] = 0.0
             self.detect(k)
         self.count[k], self.fie[k] = self.found[k].total, self.found[k].fie
         self.found[k].vertices = self.pairs[k] = None
