@@ -395,6 +395,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default=None, help="comma-separated case numbers (0-based) of CASES")
     ap.add_argument("--low-lambda", type=float, default=None, help="also run the face method at this lambda")
     ap.add_argument("--no-old", action="store_true", help="skip the old per-frame solver")
+    ap.add_argument("--per-frame", action="store_true",
+                    help="also run the current solver with temporal=False (its per-frame mode)")
     ap.add_argument("--old-ref", default=OLD_SOLVER_REF, help="git commit of the old solver")
     ap.add_argument("--detect", action="store_true", help="only compare detection algorithms")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -426,13 +428,16 @@ def main(argv=None) -> int:
     print(RULE)
     rows, lines = [], []
     start = time.perf_counter()
-    variants = [(options, "")]
+    variants = [(options, "", True)]
     if args.low_lambda is not None:
-        variants.append((dict(options, lam=args.low_lambda), f", lam {args.low_lambda:g}"))
+        variants.append((dict(options, lam=args.low_lambda), f", lam {args.low_lambda:g}", True))
+    if args.per_frame:
+        variants.append((dict(options, temporal=False), ", per-frame", False))
     for case in cases:
-        for opts, suffix in variants:
+        for opts, suffix, with_old in variants:
             new = run_case(*case, frames, methods, cache, opts)
-            old = run_old_case(code, case, frames, methods, opts) if code is not None else [None] * len(new)
+            old = (run_old_case(code, case, frames, methods, opts) if code is not None and with_old
+                   else [None] * len(new))
             for n, o in zip(new, old):
                 for r in (n, o):
                     if r is None:

@@ -124,3 +124,16 @@ def test_fast_source_is_solved_at_the_model_rate_and_interpolated(chain):
     # Frames between the solved ones were interpolated (every frame moved, not only every 4th).
     moved = np.any(np.abs(out.rotations - m.rotations) > 1e-9, axis=(1, 2))
     assert moved[1:4].any() and np.array_equal(out.root_positions, m.root_positions)
+
+
+def test_per_frame_mode_is_the_window_solver_without_temporal_terms(chain):
+    from moma_rt.runtime.collision import OptimizerSettings
+
+    s = OptimizerSettings(temporal=False).solved()
+    assert (s.window, s.overlap, s.velocity_weight, s.acceleration_weight, s.smooth_frames) == (1, 0, 0.0, 0.0, 0.0)
+    assert OptimizerSettings().solved() == OptimizerSettings()
+    m = bend_motion(chain, np.linspace(55.0, 70.0, 6))
+    out, rep = optimize_collisions(m, chain, temporal=False)
+    assert rep.settings.temporal is False
+    assert np.all(rep.collisions_after <= rep.collisions_before)
+    assert rep.collisions_after.sum() < rep.collisions_before.sum()

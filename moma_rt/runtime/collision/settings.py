@@ -26,7 +26,8 @@ class OptimizerSettings:
         max_iter: L-BFGS-B iterations of one window solve at most.
         max_angle: bound on each component of a rotation increment.
         step_bound: trust region of one solve: each component moves at most this far from where it starts.
-        redetect: solves per window at most (three times as many on the first window, which starts cold).
+        redetect: solves per window at most (three times as many on the first window, which starts cold);
+            a detection precedes each, the committed frames are verified by the guard.
         pair_tolerance: after a window's first solve, stop once no frame has more than this many pairs.
         window: frames solved jointly (at the solve rate).
         overlap: frames of a window solved again by the next one (the look-ahead that lets a correction
@@ -55,7 +56,7 @@ class OptimizerSettings:
     max_iter: int = 15
     max_angle: float = 0.35
     step_bound: float = 0.1
-    redetect: int = 1
+    redetect: int = 2
     pair_tolerance: int = 2
     window: int = 8
     overlap: int = 2

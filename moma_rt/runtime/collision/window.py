@@ -364,8 +364,11 @@ class WindowSolver:
             if s.smooth_frames > 0 and self.keys.shape[0] > 1:
                 soft = self.smoothed(k)
                 if not np.array_equal(soft, raw):
+                    # Kept if it has no more pairs than the frame's last detection (before its last solve),
+                    # or few against the input's.
+                    last = self.found[k].total if self.found[k] is not None else 0
+                    limit = max(s.pair_tolerance, SMOOTH_KEEP * self.first_pairs[k], last)
                     total, ok = self._try(k, soft)
-                    limit = max(s.pair_tolerance, SMOOTH_KEEP * self.first_pairs[k])
                     tried = ok and total <= limit
             if tried:
                 self.kept[k] = KEPT_SOLVED
