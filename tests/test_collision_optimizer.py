@@ -130,7 +130,7 @@ def test_per_frame_mode_is_the_window_solver_without_temporal_terms(chain):
     from moma_rt.runtime.collision import OptimizerSettings
 
     s = OptimizerSettings(temporal=False).solved()
-    assert (s.window, s.overlap, s.velocity_weight, s.acceleration_weight, s.smooth_frames) == (1, 0, 0.0, 0.0, 0.0)
+    assert (s.window, s.overlap, s.smooth_frames) == (1, 0, 0.0) and s.acceleration_weight > 0
     assert OptimizerSettings().solved() == OptimizerSettings()
     m = bend_motion(chain, np.linspace(55.0, 70.0, 6))
     out, rep = optimize_collisions(m, chain, temporal=False)

@@ -26,7 +26,7 @@ class OptimizerSettings:
         max_iter: L-BFGS-B iterations of one window solve at most.
         max_angle: bound on each component of a rotation increment.
         step_bound: trust region of one solve: each component moves at most this far from where it starts.
-        redetect: solves per window at most (three times as many on the first window, which starts cold);
+        redetect: solves per window at most (three times as many on the first frame, which starts cold);
             a detection precedes each, the committed frames are verified by the guard.
         pair_tolerance: after a window's first solve, stop once no frame has more than this many pairs.
         window: frames solved jointly (at the solve rate).
@@ -43,8 +43,9 @@ class OptimizerSettings:
             rotation in that frame (a hand against a thigh moves the arm, not the standing leg).
         smooth_frames: standard deviation, in key frames, of a Gaussian over time applied to the solved
             increments before the guard (0 turns it off); a frame keeps it only where it brings no pairs back.
-        temporal: False solves every key frame on its own (``window`` 1, no overlap, no temporal terms, no
-            Gaussian), warm started from the frame before: the per-frame behaviour, faster, with more jerk.
+        temporal: False solves every key frame on its own (``window`` 1, no overlap, no Gaussian), warm
+            started from the frame before; the velocity and acceleration terms then tie it to the two frames
+            committed before it only (causal): the per-frame behaviour, cheaper per frame.
         measure: report the input's and the output's collisions per frame (False: zeros).
     """
 
@@ -111,7 +112,7 @@ class OptimizerSettings:
         """The settings the window solver runs with: these, or with ``temporal`` off the per-frame ones."""
         if self.temporal:
             return self
-        return replace(self, window=1, overlap=0, velocity_weight=0.0, acceleration_weight=0.0, smooth_frames=0.0)
+        return replace(self, window=1, overlap=0, smooth_frames=0.0)
 
     def step(self, fps: float) -> int:
         """Frames between solved frames for a clip at ``fps``."""

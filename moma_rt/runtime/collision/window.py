@@ -409,8 +409,17 @@ class WindowSolver:
                 seen = min(first + s.overlap, last)
                 for k in range(seen, last):
                     self.delta[k] = self.delta[seen - 1]
-            rounds = s.redetect * (COLD_START_ROUNDS if first == 0 else 1)
-            iters, evals = self.run_window(ks, rounds)
+            iters = evals = 0
+            rounds = s.redetect
+            if first == 0 and ks.shape[0] > 1:
+                # The cold start on the first frame alone (a window's evaluation costs every frame of it),
+                # its increments the warm start of the rest of the window.
+                iters, evals = self.run_window(ks[:1], s.redetect * COLD_START_ROUNDS)
+                self.delta[ks[1:]] = self.delta[ks[0]]
+            elif first == 0:
+                rounds = s.redetect * COLD_START_ROUNDS
+            it, ev = self.run_window(ks, rounds)
+            iters, evals = iters + it, evals + ev
             done = ks if last == nk else ks[:hop]
             for k in done.tolist():
                 self.commit(k)
