@@ -19,8 +19,9 @@ at its current increments and held fixed within one L-BFGS-B solve; detection an
 ``redetect`` times per window, each round's pairs joining the sets. A frame a solve left with clearly more pairs
 than it started with slid out of its pair set and restarts from its best checked candidate. Windows overlap by
 ``overlap`` frames: those are solved again, warm started, by the next window, and only the others are
-committed. A committed frame keeps its correction if it has no more penalised pairs than the input frame, else
-its best checked candidate if that has none more, else the input (the guard).
+committed. The guard on a committed frame tries its correction smoothed over time (a Gaussian), as solved, scaled
+by ``FALLBACK_SCALES``, its best checked candidate, and keeps the first with no more penalised pairs than the
+input frame, else the input. The first window's first frame is solved alone first (the cold start).
 """
 
 from __future__ import annotations
