@@ -76,7 +76,7 @@ class OptimizerSettings:
             return InvalidDataError(f"optimizer setting {name} must be {rule}, got {getattr(self, name)!r}")
 
         if not (isinstance(self.lam, (int, float)) and 0.0 < self.lam < 1.0):
-            raise bad("lam", "in (0, 1)")
+            raise InvalidDataError(f"lambda (the collision weight lam) must lie in (0, 1), got {self.lam!r}")
         if self.method not in ("face", "vertex"):
             raise bad("method", "'face' or 'vertex'")
         if self.pair_set not in ("near", "colliding"):
