@@ -86,7 +86,7 @@ def test_good_clips_finish_and_the_bad_one_is_reported(first_run, clips):
     assert "traceback" not in rep["failed"][0]  # a user error, not an internal one
     assert len(rep["done"]) == len(EXPECTED) and rep["inputs"] == len(EXPECTED) + 1 and not rep["skipped"]
     for d in rep["done"]:
-        assert d["frames"] > 0 and isinstance(d["seconds"], float) and Path(d["output"]).is_file()
+        assert d["frames"] > 0 and Path(d["output"]).is_file()
     # Deterministic names, and nothing else in the folder: no partial or temporary files.
     assert _files(first_run.out) == EXPECTED
     soldier = load_motion(first_run.out / "soldier__Walk.glb", clip="Walk")

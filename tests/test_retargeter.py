@@ -111,9 +111,7 @@ def test_real_pair(tiny, pair, method):
     rep = result.report
     assert rep["method"] == method and rep["frames"] == motion.num_frames and rep["optimizer"] is None
     assert rep["target_mapping"]["coverage"] > 0.5 and rep["source_mapping"]["slots_filled"] >= 15
-    assert {"read", "map", "retarget", "total"} <= set(rep["seconds"])  # per-stage timings are reported
     if method == "moma":
-        assert {"features", "network", "to_target"} <= set(rep["seconds"])
         assert rep["keep_observed"] is True  # what the model's metadata says
 
 

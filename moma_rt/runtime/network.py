@@ -68,16 +68,17 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     offsets = np.arange(length)
     for first in range(0, len(plan.starts), batch_size):
         starts = plan.starts[first:first + batch_size]
-        idx = starts[:, None] + offsets[None]
-        frames = idx.ravel()
-        seen = observed if observed.ndim == 1 else observed[frames]
-        rot, mask, _ = features.network_input(slot_rotations[frames], seen, hips)
+        # The batch's windows overlap: inputs are made once for the frames they span, then cut into windows.
+        lo, hi = int(starts[0]), int(starts[-1]) + length
+        local = starts[:, None] - lo + offsets[None]
+        seen = observed if observed.ndim == 1 else observed[lo:hi]
+        rot, mask, _ = features.network_input(slot_rotations[lo:hi], seen, hips)
         if clip_fill is not None:
-            rot = clip_fill[frames]
+            rot = clip_fill[lo:hi]
         elif session.info.fills_input:
             # Slots absent for the whole clip: the chain and mean-pose fill, frame by frame.
             rot = heuristic_fill(rot, mask > 0, slots, mean_local).astype(np.float32)
-        out = session.run(rot.reshape(idx.shape + (s, 4)), mask.reshape(idx.shape + (s,)), static[: len(starts)])
+        out = session.run(rot[local], mask[local], static[: len(starts)])
         for i, start in enumerate(starts):
             seg = out[i].astype(np.float64)
             sl = slice(int(start), int(start) + length)

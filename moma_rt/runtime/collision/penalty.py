@@ -289,6 +289,15 @@ def _scatter(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
+def separable_hits(cand: np.ndarray, hit: np.ndarray, face_joint: np.ndarray, separable: np.ndarray):
+    """Candidate face pairs the variables can separate (pairs moving rigidly together cannot be, so they are
+    left out), with the number of hits among them and among all. (P, 2), (P,) -> (P', 2), (P',), int, int"""
+    total = int(np.count_nonzero(hit))
+    movable = separable[face_joint[cand[:, 0]], face_joint[cand[:, 1]]]
+    cand, hit = cand[movable], hit[movable]
+    return cand, hit, int(np.count_nonzero(hit)), total
+
+
 class FaceObjective:
     """The face-based penalty of the optimizer: conic fields on both faces of each pair in its pair set.
 
@@ -323,12 +332,7 @@ class FaceObjective:
 
     def select(self, cand: np.ndarray, hit: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, int, int]:
         """:meth:`detect` from a detection already made (``CollisionModel.detect``'s candidates and hits)."""
-        total = int(np.count_nonzero(hit))
-        fj = self.model.face_joint
-        # Pairs that move rigidly together under the variables cannot be separated: leave them out.
-        movable = self.separable[fj[cand[:, 0]], fj[cand[:, 1]]]
-        cand, hit = cand[movable], hit[movable]
-        count = int(np.count_nonzero(hit))
+        cand, hit, count, total = separable_hits(cand, hit, self.model.face_joint, self.separable)
         if self.pair_set == "colliding" or count == 0:
             return cand[hit], count, total
         g = self.model.num_units

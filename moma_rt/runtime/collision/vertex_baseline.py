@@ -19,7 +19,7 @@ import numpy as np
 
 from .detect import CollisionModel
 from .parts import separable_joint_pairs
-from .penalty import _dot, _scatter, receiver_backward, receiver_frames
+from .penalty import _dot, _scatter, receiver_backward, receiver_frames, separable_hits
 
 
 class VertexPlan:
@@ -96,11 +96,7 @@ class VertexObjective:
 
     def select(self, cand: np.ndarray, hit: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, int, int]:
         """:meth:`detect` from a detection already made (``CollisionModel.detect``'s candidates and hits)."""
-        total = int(np.count_nonzero(hit))
-        fj = self.model.face_joint
-        movable = self.separable[fj[cand[:, 0]], fj[cand[:, 1]]]
-        cand, hit = cand[movable], hit[movable]
-        count = int(np.count_nonzero(hit))
+        cand, hit, count, total = separable_hits(cand, hit, self.model.face_joint, self.separable)
         if cand.shape[0] == 0:
             return np.zeros((0, 2), dtype=np.int64), count, total
         f = self.model.faces
