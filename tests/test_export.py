@@ -169,3 +169,29 @@ def test_full_attention_exports_too(tmp_path):
                 "slots": default_slots().to_json(), "data_summary": {}, "split": {}, "step": 0}, ckpt)
     rep = export_onnx(ckpt, tmp_path / "full.onnx", log=lambda *_: None)
     assert rep["max_abs_difference"] <= 1e-4
+
+
+def test_served_loss_ignores_the_output_on_observed_slots():
+    """loss_on="served": the loss scores what the runtime serves, so the network's output where a slot
+    was observed (the runtime keeps the input there) cannot change it; on unobserved slots it does."""
+    from moma_rt.export.train import losses, served
+    q, mask, static = _inputs(b=2, w=6, s=62, seed=3)
+    truth = q.clone()
+    b, w, s = mask.shape
+    # A two-joint chain per slot is enough for the FK term: joint j hangs off slot j.
+    j = 8
+    batch = {"rotations": q, "source_mask": mask, "truth": truth,
+             "bones": torch.full((b, j, 3), 0.1), "bone_slot": torch.arange(j).expand(b, j).clone(),
+             "path": torch.tril(torch.ones(j, j)).expand(b, j, j).clone(),
+             "joint_weight": torch.ones(b, j), "slot_weight": torch.ones(b, s)}
+    g = torch.Generator().manual_seed(4)
+    pred = torch.randn(b, w, s, 4, generator=g)
+    pred = pred / pred.norm(dim=-1, keepdim=True)
+    other = torch.where(mask.unsqueeze(-1) > 0, -pred.roll(1, dims=1), pred)  # differs only where observed
+    a = losses(served(pred, batch), batch, 0.5)["total"]
+    c = losses(served(other, batch), batch, 0.5)["total"]
+    assert torch.allclose(a, c)
+    raw = losses(pred, batch, 0.5)["total"]
+    assert float(a) < float(raw)  # observed slots are exact once served
+    moved = torch.where(mask.unsqueeze(-1) > 0, pred, pred.roll(1, dims=1))  # differs where unobserved
+    assert not torch.allclose(losses(served(moved, batch), batch, 0.5)["total"], a)

@@ -56,6 +56,10 @@ class TrainConfig:
     # "steps": the learning rate follows the step count only, so a run gives the same model whatever
     # machine, load or interruptions it met (max_minutes is then only a safety stop). "budget": model v1's.
     schedule: str = "steps"
+    # "served": the loss sees what the runtime serves, the input kept on observed slots (model v2's
+    # runtime keeps them), so no capacity goes to reproducing what the network was given. "output": the
+    # raw network output everywhere (the first v2 model's loss).
+    loss_on: str = "served"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -94,6 +98,11 @@ def fk_positions(rotations: torch.Tensor, bones: torch.Tensor, bone_slot: torch.
     per_bone = torch.gather(rotations, 2, idx)
     vec = quat_rotate(per_bone, bones[:, None].expand(b, w, -1, -1))
     return torch.einsum("bij,bwjc->bwic", path, vec)
+
+
+def served(pred: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The runtime's output: the input rotation on observed slots, the network's elsewhere. (B, W, S, 4)"""
+    return torch.where(batch["source_mask"].unsqueeze(-1) > 0, batch["rotations"], pred)
 
 
 def losses(pred: torch.Tensor, batch: dict[str, torch.Tensor], rotation_weight: float) -> dict[str, torch.Tensor]:
@@ -228,6 +237,8 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         batch = to_torch(batches.next())
         model.train()
         pred = model(batch["rotations"], batch["source_mask"], batch["target_static"])
+        if cfg.loss_on == "served":
+            pred = served(pred, batch)
         loss = losses(pred, batch, cfg.rotation_weight)
         opt.zero_grad(set_to_none=True)
         loss["total"].backward()
@@ -238,7 +249,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
             record(step=step, lr=opt.param_groups[0]["lr"], **{k: float(v.detach()) for k, v in loss.items()},
                    budget_seconds=round(budget_minutes() * 60.0, 1), wall_seconds=round(time.time() - start, 1))
         if step % cfg.validate_every == 0 or step == limit:
-            val = validate(model, val_batches, cfg.rotation_weight)
+            val = validate(model, val_batches, cfg.rotation_weight, cfg.loss_on)
             record(step=step, validation=val)
             log(f"step {step}: train {float(loss['total']):.5f} (pos {float(loss['position']):.5f}), "
                 f"validation {val['total']:.5f} (pos {val['position']:.5f}), "
@@ -250,7 +261,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
             save(ckpt_path, val)
             last_ckpt = time.time()
     if val is None or step % cfg.validate_every:
-        val = validate(model, val_batches, cfg.rotation_weight)
+        val = validate(model, val_batches, cfg.rotation_weight, cfg.loss_on)
         if val["total"] < best:
             best = val["total"]
             save(out / "best.pt", val)
@@ -309,11 +320,14 @@ class Prefetcher:
 
 
 @torch.no_grad()
-def validate(model: MaskedPoseAutoencoder, batches: list[dict], rotation_weight: float) -> dict[str, float]:
+def validate(model: MaskedPoseAutoencoder, batches: list[dict], rotation_weight: float,
+             loss_on: str = "served") -> dict[str, float]:
     model.eval()
     acc: dict[str, float] = {}
     for b in batches:
         pred = model(b["rotations"], b["source_mask"], b["target_static"])
+        if loss_on == "served":
+            pred = served(pred, b)
         for k, v in losses(pred, b, rotation_weight).items():
             acc[k] = acc.get(k, 0.0) + float(v) / len(batches)
     return acc
