@@ -193,23 +193,26 @@ class Skeleton:
 
     def _fk_deep(self, rotations: np.ndarray, root_positions: np.ndarray,
                  offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`fk` for hierarchies with many levels (a 10,000-joint chain): the same level by level
-        products, joints first in memory and the quaternion algebra written out, so each level costs a few
-        small numpy calls instead of the general functions' axis juggling. Same shapes and formulas."""
-        rot = np.moveaxis(rotations, -2, 0)  # (J, ..., 4)
-        off = np.moveaxis(offsets, -2, 0)  # (J, ..., 3)
-        world_rot = np.empty(rot.shape)
-        world_pos = np.empty(off.shape)
-        world_rot[0] = rot[0]
-        world_pos[0] = root_positions
-        for level in self._levels:
-            par = self.parents[level]
-            if level.size == 1:  # a chain: plain indices, views instead of copies
-                level, par = int(level[0]), int(par[0])
-            pr = world_rot[par]
-            world_rot[level] = _mul(pr, rot[level])
-            world_pos[level] = world_pos[par] + _rotate(pr, off[level])
-        return np.moveaxis(world_rot, 0, -2), np.moveaxis(world_pos, 0, -2)
+        """:meth:`fk` for hierarchies with many levels (a 10,000-joint chain), by pointer jumping.
+
+        Each joint holds the transform from an ancestor's frame to its own, starting with its parent's
+        (the local transform). A step composes it with that ancestor's own transform and jumps to the
+        ancestor's ancestor, for every joint at once, so log2(depth) vectorised steps reach the root instead
+        of one Python step per level. The products are the same, grouped differently: the results agree with
+        the level loop to rounding (about 1e-12 relative), not to the bit. Same shapes.
+        """
+        rot = np.moveaxis(rotations, -2, 0).copy()  # (J, ..., 4): ancestor -> joint rotation
+        pos = np.moveaxis(offsets, -2, 0).copy()  # (J, ..., 3): the joint in its ancestor's frame
+        pos[0] = root_positions
+        ancestor = self.parents.astype(np.int64)
+        pending = np.flatnonzero(ancestor >= 0)
+        while pending.size:
+            a = ancestor[pending]
+            ra = rot[a]
+            rot[pending], pos[pending] = _mul(ra, rot[pending]), pos[a] + _rotate(ra, pos[pending])
+            ancestor[pending] = ancestor[a]
+            pending = pending[ancestor[pending] >= 0]
+        return np.moveaxis(rot, 0, -2), np.moveaxis(pos, 0, -2)
 
     @cached_property
     def rest_pose(self) -> tuple[np.ndarray, np.ndarray]:

@@ -232,8 +232,15 @@ def test_the_deep_fk_gives_the_same_numbers_as_the_general_one():
         p = parents[j]
         ref_r[:, j] = quat.mul(ref_r[:, p], rot[:, j])
         ref_p[:, j] = ref_p[:, p] + quat.rotate(ref_r[:, p], sk.rest_offsets[j])
-    np.testing.assert_array_equal(world_r, ref_r)
-    np.testing.assert_array_equal(world_p, ref_p)
+    # Pointer jumping groups the same products differently: equal to rounding, not to the bit.
+    np.testing.assert_allclose(world_r, ref_r, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(world_p, ref_p, rtol=1e-11, atol=1e-10)
+    moved = rng.normal(size=(5, n, 3))  # explicit local translations take the rest offsets' place
+    ref_t = np.empty_like(world_p)
+    ref_t[:, 0] = pos
+    for j in range(1, n):
+        ref_t[:, j] = ref_t[:, parents[j]] + quat.rotate(ref_r[:, parents[j]], moved[:, j])
+    np.testing.assert_allclose(sk.fk(rot, pos, moved)[1], ref_t, rtol=1e-11, atol=1e-10)
 
 
 def test_a_10000_deep_chain_reads_and_copy_retargets(tmp_path):
