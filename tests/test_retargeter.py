@@ -409,3 +409,31 @@ def test_network_stage_memory_is_the_output_plus_a_constant(tiny):
         extra[frames] = peak - pred.nbytes
     # Four times the frames, not more working memory beside the output (windows and blocks are bounded).
     assert extra[8000] < 1.25 * extra[2000] + 2**20, extra
+
+
+class _ObservedNoiseModel(_DriftingModel):
+    """A stand-in whose output is the input on unobserved slots and noise on observed ones."""
+
+    def run(self, rotations, source_mask, target_static):
+        noise = quat.normalize(np.random.default_rng(int(source_mask.sum())).normal(size=rotations.shape))
+        return np.where(source_mask[..., None] > 0, noise, rotations).astype(np.float32)
+
+
+def test_observed_outputs_of_the_network_never_reach_the_served_motion():
+    """keep_observed: what the network says on observed slots is not served, and neither the cross-fade
+    nor the smoothing carries it into the neighbouring masked frames."""
+    motion = load_motion(real_path(*BANDAI_WALK)).slice(0, 90)
+    src = canonical_rig(motion.skeleton, motion=motion)
+    rot = src.slot_rotations(motion)
+    observed = np.broadcast_to(src.present, rot.shape[:2]).copy()
+    observed[::3, default_slots().index("hand_l")] = False  # per-frame gaps
+    static = np.zeros((src.slots.num_slots, 4))
+    noisy = _ObservedNoiseModel(16, 0.0)
+    clean = _DriftingModel(16, 0.0)  # the input everywhere it is observed
+    clean.run = lambda r, m, s: r  # the identity: the served motion is the input's fill
+    a = predict_slot_rotations(noisy, rot, observed, static)
+    b = predict_slot_rotations(clean, rot, observed, static)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    # Without keep_observed the noise is served, so the check above can fail.
+    c = predict_slot_rotations(noisy, rot, observed, static, keep_observed=False)
+    assert np.abs(c - b).max() > 0.1

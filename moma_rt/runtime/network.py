@@ -78,7 +78,13 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         elif session.info.fills_input:
             # Slots absent for the whole clip: the chain and mean-pose fill, frame by frame.
             rot = heuristic_fill(rot, mask > 0, slots, mean_local).astype(np.float32)
-        out = session.run(rot[local], mask[local], static[: len(starts)])
+        win_rot, win_mask = rot[local], mask[local]
+        out = session.run(win_rot, win_mask, static[: len(starts)])
+        if keep_observed:
+            # Observed slots are served as given, so the cross-fade and the smoothing of their neighbours
+            # read the given rotation there too, not the network's (a model trained on the served output
+            # leaves its observed outputs untrained).
+            out = np.where(win_mask[..., None] > 0, win_rot, out)
         for i, start in enumerate(starts):
             seg = out[i].astype(np.float64)
             sl = slice(int(start), int(start) + length)
