@@ -34,23 +34,9 @@ MOTION_SUFFIXES = (".bvh", ".npz", ".glb", ".gltf", ".fbx", ".txt", ".json")
 FORMATS = ("bvh", "glb", "npz")
 
 
-@dataclass(frozen=True)
-class Job:
-    """One clip to retarget."""
-
-    source: str           # the file
-    clip: str | None      # the animation inside a glTF/GLB, else None
-    output: str           # where the result goes
-    key: str              # stable identity used for sharding
-
-    @property
-    def label(self) -> str:
-        return self.source + (f"#{self.clip}" if self.clip is not None else "")
-
-
 @dataclass
 class BatchSettings:
-    target: str
+    target: str | None  # None only for a manifest whose every line names its target
     out: str
     format: str = "glb"
     model: str | None = None
@@ -61,6 +47,22 @@ class BatchSettings:
     jobs: int = 1
     threads: int | None = None
     force: bool = False
+
+
+@dataclass(frozen=True)
+class Job:
+    """One clip to retarget."""
+
+    source: str           # the file
+    clip: str | None      # the animation inside a glTF/GLB, else None
+    output: str           # where the result goes
+    key: str              # stable identity used for sharding
+    # A manifest's job carries its own settings (target, out, format, mapping, options); None: the batch's.
+    settings: BatchSettings | None = field(default=None, compare=False, repr=False)
+
+    @property
+    def label(self) -> str:
+        return self.source + (f"#{self.clip}" if self.clip is not None else "")
 
 
 @dataclass

@@ -25,6 +25,8 @@ class BatchReport:
     skipped: list[dict] = field(default_factory=list)
     failed: list[dict] = field(default_factory=list)
     cleaned: list[str] = field(default_factory=list)  # stale temporaries of earlier, killed runs removed
+    retried: list[dict] = field(default_factory=list)  # clips tried again after their worker died (ray engine)
+    engine: str = "local"
     seconds: float = 0.0
 
     def to_dict(self) -> dict:
@@ -37,6 +39,7 @@ class BatchReport:
     def finish(self, started: float) -> "BatchReport":
         self.done.sort(key=lambda d: d["source"])
         self.failed.sort(key=lambda d: d["source"])
+        self.retried.sort(key=lambda d: d["source"])
         self.seconds = round(time.time() - started, 3)
         return self
 

@@ -2,7 +2,8 @@
 
 ``init_worker`` loads the model session and the target character into this process (pinned to its own
 cores when asked); ``run_job`` retargets one clip, writes its output and its record atomically, and returns
-the report entry: ``{"source", "output", "frames", "seconds", ...}`` on success, ``{"source", "error"}`` on a
+the report entry (a job from a manifest carries its own settings: its target is read on first use and kept,
+the last few targets at a time): ``{"source", "output", "frames", "seconds", ...}`` on success, ``{"source", "error"}`` on a
 failure. It never raises for a bad clip, so an engine only has to deal with processes that die.
 """
 
@@ -20,6 +21,7 @@ from ..io.atomic import write_text_atomic
 from .batch_plan import BatchSettings, Job, file_sha256, output_record, settings_fingerprint, sidecar
 
 _WORKER: dict = {}
+MAX_TARGETS_HELD = 4  # characters kept per process for manifests with many targets (jobs come grouped by target)
 
 
 def init_worker(index: int, settings: BatchSettings, threads: int, core_slices: list[list[int]] | None = None,
@@ -36,14 +38,27 @@ def init_worker(index: int, settings: BatchSettings, threads: int, core_slices: 
         _limits.set_limits(**limits)
     _WORKER.clear()
     _WORKER["settings"] = settings
-    _WORKER["fingerprint"] = settings_fingerprint(settings)
-    try:
+    _WORKER["targets"] = {}
+    from .retargeter import Retargeter
+    _WORKER["retargeter"] = Retargeter(settings.model, threads=threads)
+    if settings.target:
+        _target(settings.target)  # loaded now, once; an error is kept and reported on each clip
+
+
+def _target(path: str):
+    """The character at ``path`` (read once while held), or the :class:`MomaError` reading it raised."""
+    held: dict = _WORKER["targets"]
+    if path not in held:
         from ..io import load_character
-        from .retargeter import Retargeter
-        _WORKER["retargeter"] = Retargeter(settings.model, threads=threads)
-        _WORKER["target"] = load_character(settings.target)
-    except MomaError as exc:
-        _WORKER["target_error"] = str(exc)
+        while len(held) >= MAX_TARGETS_HELD:
+            held.pop(next(iter(held)))
+        try:
+            held[path] = load_character(path)
+        except MomaError as exc:
+            held[path] = exc
+    else:
+        held[path] = held.pop(path)  # most recently used last
+    return held[path]
 
 
 def current_limits() -> dict:
@@ -54,17 +69,18 @@ def current_limits() -> dict:
 def run_job(job: Job) -> dict:
     """Retarget one clip in a process set up by :func:`init_worker`; the report entry (never raises for a
     bad clip or an unwritable output)."""
-    s: BatchSettings = _WORKER["settings"]
+    s: BatchSettings = job.settings or _WORKER["settings"]
     t = time.perf_counter()
-    if "target_error" in _WORKER:
-        return {"source": job.label, "error": _WORKER["target_error"]}
+    target = _target(s.target)
+    if isinstance(target, MomaError):
+        return {"source": job.label, "error": str(target)}
     try:
         digest = file_sha256(job.source)  # before reading: the record names the bytes that were read
-        result = _WORKER["retargeter"].retarget(job.source, _WORKER["target"], optimize=s.optimize, lam=s.lam,
+        result = _WORKER["retargeter"].retarget(job.source, target, optimize=s.optimize, lam=s.lam,
                                                 method=s.method, mapping=s.mapping, clip=job.clip)
         try:
             result.save(job.output)
-            write_text_atomic(sidecar(job.output), json.dumps(output_record(job, _WORKER["fingerprint"], digest)))
+            write_text_atomic(sidecar(job.output), json.dumps(output_record(job, settings_fingerprint(s), digest)))
         except OSError as exc:
             where = exc.filename or job.output
             return {"source": job.label, "error": f"cannot write {where}: {exc.strerror or exc}"}

@@ -3,6 +3,7 @@
     moma-retarget --demo                                   # the generated demo, default model, no data needed
     moma-retarget walk.bvh --target hero.glb --out out/
     moma-retarget clips/ --target hero.glb --out out/ --jobs 2 --shard 0/4 --report report.json
+    moma-retarget --manifest jobs.jsonl --out out/ --engine ray --address auto --report report.json
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 from ..errors import MomaError
 from ..io.atomic import write_text_atomic
-from .batch import FORMATS, BatchSettings, check_writable_file, run_batch, write_report
+from .batch import ENGINES, FORMATS, BatchSettings, check_writable_file, run_batch, write_report
 
 DEMO_REMOVED = ("Spine1", "LeftHandIndex1", "LeftHandIndex2", "RightHandIndex1", "RightHandIndex2",
                 "LeftToeBase", "LeftToe_End", "RightToeBase", "RightToe_End", "HeadTop_End")
@@ -28,6 +29,16 @@ def _shard(text: str) -> tuple[int, int]:
     if n < 1 or not 0 <= i < n:
         raise argparse.ArgumentTypeError(f"shard {text!r}: need 0 <= I < N")
     return i, n
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"need a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"need at least 1, got {v}")
+    return v
 
 
 def _lambda(text: str) -> float:
@@ -52,9 +63,17 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("moma", "copy"), default="moma", help="network or copy baseline")
     p.add_argument("--no-optimize", action="store_true", help="skip the collision optimizer")
     p.add_argument("--lambda", dest="lam", type=_lambda, default=0.7, help="collision weight in (0,1), default 0.7")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes of the local engine (default 1)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per worker (default cores/jobs)")
     p.add_argument("--shard", type=_shard, default=(0, 1), help="take shard I of N (stable, disjoint): I/N")
+    p.add_argument("--manifest", default=None, help="JSON lines, one job per line: source, target, optional out, "
+                                                    "clip, mapping, format, options (see docs/build_farm.md)")
+    p.add_argument("--engine", choices=ENGINES, default="local",
+                   help="local worker processes (default) or Ray actors (pip install \"moma-rt[ray]\")")
+    p.add_argument("--address", default=None, help="Ray cluster: auto, HOST:6379 or ray://HOST:10001 "
+                                                   "(default: a local cluster on this machine)")
+    p.add_argument("--workers", type=_positive, default=None,
+                   help="Ray actors (default: the cluster's CPUs / --threads)")
     p.add_argument("--report", default=None, help="write the JSON report here")
     p.add_argument("--mapping", default=None, help="target joint-to-slot override (JSON or TOML)")
     p.add_argument("--force", action="store_true", help="redo clips whose outputs are up to date")
@@ -99,10 +118,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.demo:
             return run_demo(args)
-        if not args.sources or not args.target:
-            print("moma-retarget: give SOURCES and --target (or --demo); see --help", file=sys.stderr)
+        if args.manifest is None and (not args.sources or not args.target):
+            print("moma-retarget: give SOURCES and --target, or --manifest (or --demo); see --help", file=sys.stderr)
             return 2
-        if not Path(args.target).is_file():
+        if args.sources and not args.target:
+            print("moma-retarget: SOURCES need --target (a manifest's lines may name their own)", file=sys.stderr)
+            return 2
+        if (args.address or args.workers) and args.engine != "ray":
+            print("moma-retarget: --address and --workers are for --engine ray (the local engine takes --jobs)",
+                  file=sys.stderr)
+            return 2
+        if args.target and not Path(args.target).is_file():
             print(f"moma-retarget: {args.target}: target character not found", file=sys.stderr)
             return 2
         if args.report:
@@ -111,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
                                  optimize=not args.no_optimize, lam=args.lam, method=args.method,
                                  mapping=args.mapping, jobs=max(1, args.jobs), threads=args.threads,
                                  force=args.force)
-        report = run_batch(args.sources, settings, args.shard, progress=not args.quiet)
+        report = run_batch(args.sources, settings, args.shard, progress=not args.quiet, manifest=args.manifest,
+                           engine=args.engine, address=args.address, workers=args.workers)
     except MomaError as exc:
         print(f"moma-retarget: {exc}", file=sys.stderr)
         return 1
@@ -123,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
     n_ok, n_skip, n_bad = len(report.done), len(report.skipped), len(report.failed)
     print(f"{n_ok} retargeted, {n_skip} up to date, {n_bad} failed, {report.seconds:.1f} s"
+          + (f", {len(report.retried)} retried after a worker died" if report.retried else "")
           + (f"; report: {args.report}" if args.report else ""))
     for f in report.failed:
         print(f"  failed: {f['error']}" if f["error"].startswith(f["source"]) else
