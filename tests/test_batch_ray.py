@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import textwrap
 from pathlib import Path
 
@@ -68,6 +70,16 @@ def crash_work(marks: Path):
 
 # -- the cluster --------------------------------------------------------------------------------------------
 
+def _end_processes_under(folder: str) -> None:
+    """End the processes a failed ``ray.init`` left behind (their command lines name its temp folder)."""
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and folder in (proc / "cmdline").read_bytes().decode(errors="replace"):
+                os.kill(int(proc.name), signal.SIGKILL)
+        except (OSError, ProcessLookupError):
+            pass
+
+
 @pytest.fixture(scope="module")
 def ray_cluster():
     ray = pytest.importorskip("ray", reason="Ray is not installed: pip install \"moma-rt[ray]\"")
@@ -76,13 +88,18 @@ def ray_cluster():
         return
     # The actors import this worktree's moma_rt and the tests package, as the driver does.
     path = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    temp = tempfile.mkdtemp(prefix="moma-ray-")  # short: Ray's socket paths live under it
     try:
         ray.init(num_cpus=2, include_dashboard=False, object_store_memory=200 * 1024 ** 2, log_to_driver=False,
-                 runtime_env={"env_vars": {"PYTHONPATH": path}})
+                 runtime_env={"env_vars": {"PYTHONPATH": path}}, _temp_dir=temp)
     except Exception as exc:  # noqa: BLE001 - Ray's start-up raises plain Exception on a timeout
-        pytest.skip(f"Ray could not start a local cluster on this machine: {exc}")
+        _end_processes_under(temp)
+        shutil.rmtree(temp, ignore_errors=True)
+        pytest.skip(f"Ray could not start a local cluster on this machine (its raylet gives its agents 15 s "
+                    f"to start; a CPU-starved machine misses that): {str(exc)[:160]}")
     yield ray
     ray.shutdown()
+    shutil.rmtree(temp, ignore_errors=True)
 
 
 # -- on Ray -------------------------------------------------------------------------------------------------
@@ -288,3 +305,102 @@ def test_ray_is_not_imported_by_the_runtime():
 def test_engine_must_be_known(tmp_path):
     with pytest.raises(MomaError, match="engine must be one of"):
         run_batch([], _settings(tmp_path / "t.bvh", tmp_path / "o"), engine="dask")
+
+
+# -- the pool's bookkeeping, on a stand-in for Ray ------------------------------------------------------------
+
+class _Died(Exception):
+    """What the stand-in's work raises to play an actor process that dies on a clip."""
+
+
+class FakeRay:
+    """Enough of Ray's semantics for :func:`moma_rt.runtime.batch_ray._drive`, in this process: each actor
+    runs the calls sent to it in order, one at a time; an actor that dies fails every call still queued on
+    it (``RayActorError``) and is restarted. ``wait`` runs one call (the oldest of the least recently served
+    busy actor) and returns it."""
+
+    class exceptions:
+        class RayActorError(Exception):
+            pass
+
+        class ActorUnavailableError(Exception):
+            pass
+
+    def __init__(self, work):
+        self.work, self.queues, self.results, self.turn, self.most_in_flight = work, {}, {}, 0, 0
+
+    def actor(self, index: int):
+        ray, queue = self, self.queues.setdefault(index, [])
+
+        class Method:
+            def remote(self, job):
+                ref = object()
+                queue.append((ref, job))
+                ray.most_in_flight = max(ray.most_in_flight, sum(len(q) for q in ray.queues.values()))
+                return ref
+
+        return type("Actor", (), {"run": Method()})()
+
+    def wait(self, refs, num_returns=1, timeout=None):
+        done = [r for r in refs if r in self.results]
+        if done or timeout == 0:
+            return done[:num_returns], [r for r in refs if r not in done[:num_returns]]
+        busy = sorted(i for i, q in self.queues.items() if q)
+        index = busy[self.turn % len(busy)]
+        self.turn += 1
+        ref, job = self.queues[index].pop(0)
+        try:
+            self.results[ref] = ("ok", self.work(index, job))
+        except _Died:
+            for r, _ in [(ref, job)] + self.queues[index]:
+                self.results[r] = ("died", self.exceptions.RayActorError(f"actor {index} killed by SIGKILL"))
+            self.queues[index].clear()
+        return self.wait(refs, num_returns)
+
+    def get(self, ref):
+        kind, value = self.results[ref]
+        if kind == "died":
+            raise value
+        return value
+
+
+def _jobs(*names):
+    from moma_rt.runtime.batch_plan import Job
+    return [Job(f"{n}.bvh", None, f"out/{n}.bvh", n) for n in names]
+
+
+def test_the_pool_retries_the_held_clip_once_and_resends_those_behind_it():
+    from moma_rt.runtime.batch_ray import IN_FLIGHT_PER_ACTOR, RayStats, _drive
+    tries: dict[str, int] = {}
+
+    def work(actor, job):
+        tries[job.key] = tries.get(job.key, 0) + 1
+        if job.key == "always" or (job.key == "once" and tries[job.key] == 1):
+            raise _Died
+        return {"source": job.label, "output": job.output}
+
+    ray = FakeRay(work)
+    stats = RayStats()
+    names = ["a", "always", "b", "c", "once", "d", "e", "f", "g", "h"]
+    entries = list(_drive(ray, [ray.actor(0), ray.actor(1)], _jobs(*names), stats))
+    assert sorted(e["source"] for e in entries) == sorted(f"{n}.bvh" for n in names)  # one entry each
+    failed = [e for e in entries if "error" in e]
+    assert [e["source"] for e in failed] == ["always.bvh"] and "both tries" in failed[0]["error"]
+    assert {r["source"]: r["outcome"] for r in stats.retried} == {"always.bvh": "failed", "once.bvh": "done"}
+    assert tries["always"] == 2 and tries["once"] == 2
+    assert all(tries[n] == 1 for n in names if n not in ("always", "once"))  # queued behind: not a try lost
+    assert stats.deaths == 3
+    assert ray.most_in_flight <= 2 * IN_FLIGHT_PER_ACTOR  # back-pressure: never the whole list at once
+
+
+def test_the_pool_reports_clips_not_run_when_every_actor_is_gone():
+    from moma_rt.runtime.batch_ray import MAX_RESTARTS, RayStats, _drive
+
+    def work(actor, job):
+        raise _Died
+
+    ray = FakeRay(work)
+    names = [f"c{i}" for i in range(12)]
+    entries = list(_drive(ray, [ray.actor(0)], _jobs(*names), RayStats()))
+    assert len(entries) == 12 and all("error" in e for e in entries)
+    assert sum("not run" in e["error"] for e in entries) >= 12 - (MAX_RESTARTS + 1)
