@@ -55,6 +55,17 @@ def clip_folder(count: int, frames: int | None) -> Path:
     return folder
 
 
+def end_processes_under(folder: str) -> None:
+    """End the processes a failed ``ray.init`` left behind (their command lines name its temp folder)."""
+    import signal
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and folder in (proc / "cmdline").read_bytes().decode(errors="replace"):
+                os.kill(int(proc.name), signal.SIGKILL)
+        except OSError:
+            pass
+
+
 def empty_clip(job) -> dict:
     """A clip that costs nothing: what is left of a task is the scheduler's overhead."""
     return {"source": job.label, "output": job.output, "seconds": 0.0}
@@ -100,14 +111,16 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.workers} workers x 1 thread, model {Path(args.model).name}")
 
     ray = None
+    temp = tempfile.mkdtemp(prefix="moma-ray-")  # short: Ray's socket paths live under it
     try:
         import ray as ray_module
         t = time.perf_counter()
         ray_module.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False,
-                        object_store_memory=200 * 1024 ** 2)
+                        object_store_memory=200 * 1024 ** 2, _temp_dir=temp)
         ray = ray_module
         print(f"local Ray cluster ({args.workers} CPUs) started in {time.perf_counter() - t:.1f} s (not in the timings)")
     except Exception as exc:  # noqa: BLE001 - ImportError, or Ray's start-up timing out on a loaded machine
+        end_processes_under(temp)
         print(f"Ray could not start here, so only the local engine is timed: {str(exc)[:200]}")
 
     rows = []
@@ -134,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if ray is not None:
             ray.shutdown()
-        for f in (folder, opt_folder, few, out_root):
+        for f in (folder, opt_folder, few, out_root, Path(temp)):
             shutil.rmtree(f, ignore_errors=True)
 
     print(f"\n{describe(gflops)}")
