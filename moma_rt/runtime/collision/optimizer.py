@@ -6,8 +6,9 @@ cubic spline, for sources faster than ``solve_fps``), guards every frame against
 The objective and the solver are described in :mod:`.window`; the settings in :class:`.OptimizerSettings`.
 
 No output frame has more penalised colliding pairs than the same input frame: a frame keeps its correction
-only if it has no more than the input, else its best checked candidate, else it is the input, to the bit
-(``CollisionReport.kept`` says which). The report counts exactly the motion it returns.
+(smoothed over time) only if it has no more than the input, else part of it, scaled down smoothly over its
+neighbours too (:mod:`.guard`), else it is the input, to the bit (``CollisionReport.kept`` says which). The
+report counts exactly the motion it returns.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from ...character import Character
 from ...errors import InvalidDataError
@@ -27,10 +27,11 @@ from ._blas import single_thread_blas
 from .detect import CollisionModel
 from .parts import default_variable_joints
 from .penalty import FaceObjective
-from .report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED, CollisionReport, FrameCounter, frame_collisions
+from .guard import ClipGuard, frame_increments, smooth_increments
+from .report import KEPT_INPUT, CollisionReport, FrameCounter, frame_collisions
 from .settings import OptimizerSettings
 from .vertex_baseline import VertexObjective
-from .window import FALLBACK_SCALES, WindowSolver, window_objective
+from .window import WindowSolver, window_objective
 
 __all__ = ["CollisionReport", "OptimizerSettings", "frame_collisions", "optimize_collisions", "window_objective_at"]
 
@@ -134,7 +135,7 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     solver = _solver(motion, character, reference, settings, model, variable, keys)
     solver.run()
     start = time.perf_counter()
-    delta, kept, after, fie_a = _all_frames(solver, nt)
+    delta, kept, after, fie_a = _all_frames(solver, nt, settings.solved())
     counter = solver.counter
     out_rot = np.stack([counter.rotations(t, delta[t]) if kept[t] != KEPT_INPUT else motion.rotations[t]
                         for t in range(nt)]) if nt else motion.rotations.copy()
@@ -167,35 +168,14 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     return result, report
 
 
-def _all_frames(solver: WindowSolver, nt: int):
-    """Increments, kept codes and counts of every frame: the key frames' own, and between them the cubic
-    spline of the key frames' increments, guarded against the input. -> (T, n, 3), (T,), (T,), (T,)"""
-    keys = solver.keys
-    nv = solver.delta.shape[1]
-    delta = np.zeros((nt, nv, 3))
-    kept = np.full(nt, KEPT_INPUT, dtype=np.int64)
-    after = np.zeros(nt, dtype=np.int64)
-    fie = np.zeros(nt)
-    delta[keys], kept[keys], after[keys], fie[keys] = solver.delta, solver.kept, solver.count, solver.fie
-    counter = solver.counter
-    between = np.setdiff1d(np.arange(nt), keys)
-    if between.size == 0:
-        return delta, kept, after, fie
-    delta[between] = CubicSpline(keys, delta[keys], axis=0)(between) if keys.shape[0] > 1 else delta[keys[0]]
-    for t in between.tolist():
-        if not np.any(delta[t]):
-            continue
-        # The interpolated correction, else it scaled down (as the key frames' guard), else the input.
-        spline = delta[t].copy()
-        for code, scale in ((KEPT_SOLVED, 1.0),) + tuple((KEPT_CHECKED, a) for a in FALLBACK_SCALES):
-            n, f = counter.count(t, counter.rotations(t, scale * spline))
-            solver.detections[t] += 1
-            if n == 0 or solver.input_has_at_least(t, n):
-                delta[t], kept[t], after[t], fie[t] = scale * spline, code, n, f
-                break
-        else:
-            delta[t] = 0.0
-    return delta, kept, after, fie
+def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
+    """Every frame's increments, kept code and counts: the key frames' solved increments smoothed over time,
+    interpolated in between, and scaled by the clip's guard (:mod:`.guard`). -> (T, n, 3), (T,), (T,), (T,)"""
+    key_inc = smooth_increments(solver.solved, settings.smooth_frames)
+    increments = frame_increments(solver.keys, key_inc, nt)
+    step = int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
+    half_width = int(round(settings.fallback_frames * step))
+    return ClipGuard(solver, increments, half_width).run()
 
 
 def window_objective_at(motion: Motion, character: Character, first: int, length: int = 1, *,

@@ -32,9 +32,9 @@ class CollisionReport:
         detections: detections run per frame. (T,)
         penalty_pairs: colliding pairs the variables can separate at the frame's first detection. (T,) int
         load: ``os.getloadavg()`` at the start, as the timing context.
-        kept: what each output frame is: 0 the solved (or, between solved frames, interpolated)
-            correction, 3 the best candidate a detection checked for the frame, 2 the input frame (every
-            correction had more penalised pairs than the input, or none was needed). (T,) int
+        kept: what each output frame is: 0 its whole correction (solved, smoothed over time, and between
+            solved frames interpolated), 3 part of it (scaled down by the guard, see :mod:`.guard`), 2 the
+            input frame (every scale had more penalised pairs than the input, or none was needed). (T,) int
         settings: the settings the optimizer ran with (``settings.lam`` is the λ used).
     """
 
@@ -58,7 +58,7 @@ class CollisionReport:
         return (self.settings or OptimizerSettings()).lam
 
     def summary(self) -> dict[str, float]:
-        """Means over frames, and how many output frames fell back to a checked candidate or the input."""
+        """Means over frames, and how many output frames kept part of their correction or the input."""
         kept = np.zeros(self.ms_per_frame.shape[0], dtype=np.int64) if self.kept is None else self.kept
         return dict(method=self.method, lam=self.lam, frames=int(self.ms_per_frame.shape[0]),
                     collisions_before=float(np.mean(self.collisions_before)),

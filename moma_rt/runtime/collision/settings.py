@@ -42,10 +42,13 @@ class OptimizerSettings:
         freeze_planted_legs: the variable joints between the root and a planted foot keep the input's
             rotation in that frame (a hand against a thigh moves the arm, not the standing leg).
         smooth_frames: standard deviation, in key frames, of a Gaussian over time applied to the solved
-            increments before the guard (0 turns it off); a frame keeps it only where it brings no pairs back.
+            increments before the guard (0 turns it off).
+        fallback_frames: where the guard must scale a frame's correction down, its neighbours within this
+            many key frames are scaled down with it, over a smooth ramp (0: each frame on its own).
         temporal: False solves every key frame on its own (``window`` 1, no overlap, no Gaussian), warm
             started from the frame before; the velocity and acceleration terms then tie it to the two frames
-            committed before it only (causal): the per-frame behaviour, cheaper per frame.
+            committed before it only (causal), and the guard scales each frame on its own (no
+            ``fallback_frames``): the per-frame behaviour, cheaper per frame.
         measure: report the input's and the output's collisions per frame (False: zeros).
     """
 
@@ -68,6 +71,7 @@ class OptimizerSettings:
     contact_height: float = 0.03
     freeze_planted_legs: bool = True
     smooth_frames: float = 1.0
+    fallback_frames: float = 2.0
     temporal: bool = True
     measure: bool = True
 
@@ -84,7 +88,8 @@ class OptimizerSettings:
         for name in ("sigma", "max_angle", "step_bound", "solve_fps"):
             if not getattr(self, name) > 0:
                 raise bad(name, "positive")
-        for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height", "smooth_frames"):
+        for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height", "smooth_frames",
+                     "fallback_frames"):
             if not getattr(self, name) >= 0:
                 raise bad(name, "0 or more")
         if self.reach is not None and not self.reach > 0:
@@ -112,7 +117,7 @@ class OptimizerSettings:
         """The settings the window solver runs with: these, or with ``temporal`` off the per-frame ones."""
         if self.temporal:
             return self
-        return replace(self, window=1, overlap=0, smooth_frames=0.0)
+        return replace(self, window=1, overlap=0, smooth_frames=0.0, fallback_frames=0.0)
 
     def step(self, fps: float) -> int:
         """Frames between solved frames for a clip at ``fps``."""

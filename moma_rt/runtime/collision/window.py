@@ -19,9 +19,9 @@ at its current increments and held fixed within one L-BFGS-B solve; detection an
 ``redetect`` times per window, each round's pairs joining the sets. A frame a solve left with clearly more pairs
 than it started with slid out of its pair set and restarts from its best checked candidate. Windows overlap by
 ``overlap`` frames: those are solved again, warm started, by the next window, and only the others are
-committed. The guard on a committed frame tries its correction smoothed over time (a Gaussian), as solved, scaled
-by ``FALLBACK_SCALES``, its best checked candidate, and keeps the first with no more penalised pairs than the
-input frame, else the input. The first window's first frame is solved alone first (the cold start).
+committed, as solved; the guard over the whole clip (:mod:`.guard`) then smooths them over time and scales them
+down smoothly where a frame would have more penalised pairs than its input. The first window's first frame is
+solved alone first (the cold start).
 """
 
 from __future__ import annotations
@@ -33,17 +33,13 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .kinematics import FramePose, PointSet
-from .report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED, FrameCounter, hit_counts
+from .report import FrameCounter, hit_counts
 from .settings import OptimizerSettings
 
 COLD_START_ROUNDS = 3
 # A frame restarts from its best candidate when a solve left more than WORSE_FACTOR times its pairs plus WORSE_MARGIN.
 WORSE_FACTOR = 1.5
 WORSE_MARGIN = 5
-# A committed frame's correction scaled down by these factors, tried before its best candidate and the input.
-FALLBACK_SCALES = (0.6, 0.3)
-# The smoothed correction is kept where it leaves at most this fraction of the frame's first pairs.
-SMOOTH_KEEP = 0.05
 _FTOL = 1e-6
 _GTOL = 1e-5
 
@@ -192,15 +188,12 @@ class WindowSolver:
         nk, nv = self.keys.shape[0], counter.variable.shape[0]
         self.delta = np.zeros((nk, nv, 3))
         self.best = np.zeros((nk, nv, 3))
-        self.solved = np.zeros((nk, nv, 3))     # the committed frames' increments as solved (before the guard)
+        self.solved = np.zeros((nk, nv, 3))     # the committed frames' increments as solved (the guard's input)
         self.best_count = np.full(nk, np.iinfo(np.int64).max)
         self.found: list[Detection | None] = [None] * nk   # each key frame's latest detection
         self.pairs: list = [None] * nk      # each frame's pair set, the union of its detections
         self.terms: dict[int, FrameTerms] = {}
         self.first_pairs = np.zeros(nk, dtype=np.int64)
-        self.kept = np.full(nk, KEPT_INPUT, dtype=np.int64)
-        self.count = np.zeros(nk, dtype=np.int64)
-        self.fie = np.zeros(nk)
         nt = motion.num_frames
         self.input_count = np.full(nt, -1, dtype=np.int64)   # -1: not counted in full yet
         self.input_fie = np.full(nt, np.nan)
@@ -334,60 +327,13 @@ class WindowSolver:
             iters, evals = iters + it, evals + ev
         return iters, evals
 
-    def smoothed(self, k: int) -> np.ndarray:
-        """Key frame ``k``'s increments under a Gaussian over time (``smooth_frames`` key frames) of the solved
-        increments: the committed frames' as solved, the later ones' as they stand. (n, 3)"""
-        sd = self.settings.smooth_frames
-        reach = int(np.ceil(3.0 * sd))
-        ks = np.clip(np.arange(k - reach, k + reach + 1), 0, self.keys.shape[0] - 1)
-        w = np.exp(-0.5 * ((np.arange(-reach, reach + 1)) / sd) ** 2)
-        src = np.where((ks < k)[:, None, None], self.solved[ks], self.delta[ks])
-        return np.tensordot(w / w.sum(), src, axes=1)
-
-    def _try(self, k: int, d: np.ndarray) -> tuple[int, bool]:
-        """Detect key frame ``k`` at increments ``d`` -> its penalised pairs, and whether the guard takes it."""
-        self.delta[k] = d
-        self.detect(k)
-        total = self.found[k].total
-        return total, total == 0 or self.input_has_at_least(int(self.keys[k]), total)
-
     def commit(self, k: int) -> None:
-        """The guard on key frame ``k``. Candidates in order: the smoothed correction (if it keeps the pairs
-        removed), the solved one, the solved one scaled down (``FALLBACK_SCALES``: a frame that cannot keep its
-        whole correction keeps part of it, so it does not pop to the input), the best checked candidate, the
-        input. Each but the input is taken only with no more penalised pairs than the input frame."""
-        s = self.settings
-        raw = self.delta[k].copy()
-        self.solved[k] = raw
-        self.kept[k] = KEPT_INPUT
-        if np.any(raw):
-            tried = False
-            if s.smooth_frames > 0 and self.keys.shape[0] > 1:
-                soft = self.smoothed(k)
-                if not np.array_equal(soft, raw):
-                    # Kept if it has no more pairs than the frame's last detection (before its last solve),
-                    # or few against the input's.
-                    last = self.found[k].total if self.found[k] is not None else 0
-                    limit = max(s.pair_tolerance, SMOOTH_KEEP * self.first_pairs[k], last)
-                    total, ok = self._try(k, soft)
-                    tried = ok and total <= limit
-            if tried:
-                self.kept[k] = KEPT_SOLVED
-            elif self._try(k, raw)[1]:
-                self.kept[k] = KEPT_SOLVED
-            else:
-                for a in FALLBACK_SCALES:
-                    if self._try(k, a * raw)[1]:
-                        self.kept[k] = KEPT_CHECKED
-                        break
-                else:
-                    if np.any(self.best[k]) and self._try(k, self.best[k].copy())[1]:
-                        self.kept[k] = KEPT_CHECKED
-        if self.kept[k] == KEPT_INPUT:
-            self.delta[k] = 0.0
-            self.detect(k)
-        self.count[k], self.fie[k] = self.found[k].total, self.found[k].fie
-        self.found[k].vertices = self.pairs[k] = None
+        """Key frame ``k`` is done: its increments as solved are kept for the guard over the whole clip
+        (:mod:`.guard`), and its detections' memory is freed."""
+        self.solved[k] = self.delta[k]
+        if self.found[k] is not None:
+            self.found[k].vertices = None
+        self.pairs[k] = None
         for old in [j for j in self.terms if j < k - 2]:
             del self.terms[old]
 

@@ -1,0 +1,133 @@
+"""The guard over the whole clip: corrections made smooth in time, then scaled down smoothly where they must be.
+
+Once every key frame is solved, each output frame ``t`` gets ``a_t * C_t``:
+
+- ``C``: the solved increments of the key frames under a Gaussian over time (``smooth_frames`` key frames), and
+  between key frames (sources faster than ``solve_fps``) their cubic spline. (T, n, 3)
+- ``a``: the correction's scale, in [0, 1]. A frame's *admissible* scale is the first of ``SCALE_LEVELS``
+  (1, 0.75, 0.5, 0.25) at which it has no more penalised pairs than the input frame, else 0 (the input, to the
+  bit). Taken frame by frame that would pop (a frame at 0.25 between frames at 1 is a step in the motion), so the
+  scales are made smooth over time: the admissible scales' running minimum over ``fallback_frames`` key frames on
+  either side, under a Gaussian of half that width, and never above the frame's own admissible scale. A frame whose
+  smooth scale differs from every scale it passed at is checked there; where that check fails its admissible
+  scale drops a level and the curve is made again, until every frame is checked (each round lowers some scale
+  by a level, so it ends; after ``MAX_ROUNDS`` an unchecked frame takes its largest checked scale below).
+
+So no output frame has more penalised pairs than its input frame, as before, and a frame that cannot keep all of
+its correction takes its neighbours down with it over a ramp instead of standing out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.ndimage import gaussian_filter1d, minimum_filter1d
+
+from .report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED
+
+# The scales a frame's correction is tried at, largest first; 0 (the input) always passes.
+SCALE_LEVELS = (1.0, 0.75, 0.5, 0.25)
+MAX_ROUNDS = 8
+_SAME = 1e-9
+
+
+def smooth_increments(solved: np.ndarray, sd: float) -> np.ndarray:
+    """Key-frame increments under a Gaussian over time of ``sd`` key frames (edges held). (K, n, 3) -> same"""
+    if sd <= 0 or solved.shape[0] < 2:
+        return solved.copy()
+    return gaussian_filter1d(solved, sd, axis=0, mode="nearest", truncate=3.0)
+
+
+def frame_increments(keys: np.ndarray, key_increments: np.ndarray, nt: int) -> np.ndarray:
+    """Increments of every frame: the key frames' own, a cubic spline of them in between. -> (T, n, 3)"""
+    out = np.zeros((nt,) + key_increments.shape[1:])
+    out[keys] = key_increments
+    between = np.setdiff1d(np.arange(nt), keys)
+    if between.size:
+        out[between] = (CubicSpline(keys, key_increments, axis=0)(between) if keys.shape[0] > 1
+                        else key_increments[0])
+    return out
+
+
+def smooth_scales(admissible: np.ndarray, half_width: int) -> np.ndarray:
+    """Scales that change smoothly over time and never exceed ``admissible``: its running minimum over
+    ``half_width`` frames on either side under a Gaussian of ``half_width / 2`` frames. (T,) -> (T,)"""
+    if half_width <= 0 or admissible.shape[0] < 2:
+        return admissible.copy()
+    low = minimum_filter1d(admissible, 2 * half_width + 1, mode="nearest")
+    soft = gaussian_filter1d(low, half_width / 2.0, mode="nearest", truncate=3.0)
+    return np.minimum(soft, admissible)
+
+
+class ClipGuard:
+    """Chooses every frame's scale (see the module docstring) and counts the frames as returned.
+
+    Args:
+        solver: the :class:`~.window.WindowSolver` after :meth:`run` (its counter, input counts, detections).
+        increments: every frame's correction ``C_t`` at scale 1. (T, n, 3)
+        half_width: the scale curve's ramp, in frames (0: each frame its own admissible scale).
+    """
+
+    def __init__(self, solver, increments: np.ndarray, half_width: int) -> None:
+        self.solver = solver
+        self.increments = increments
+        self.half_width = int(half_width)
+        nt = increments.shape[0]
+        self.passed: list[dict[float, tuple[int, float]]] = [{} for _ in range(nt)]
+        self.failed: list[set[float]] = [set() for _ in range(nt)]
+
+    def check(self, t: int, scale: float) -> bool:
+        """Whether frame ``t`` at ``scale`` has no more penalised pairs than the input frame (detects once)."""
+        for s in self.passed[t]:
+            if abs(s - scale) < _SAME:
+                return True
+        if any(abs(s - scale) < _SAME for s in self.failed[t]):
+            return False
+        solver = self.solver
+        n, fie = solver.counter.count(t, solver.counter.rotations(t, scale * self.increments[t]))
+        solver.detections[t] += 1
+        if n == 0 or solver.input_has_at_least(t, n):
+            self.passed[t][scale] = (n, fie)
+            return True
+        self.failed[t].add(scale)
+        return False
+
+    def admissible(self, t: int, below: float = 2.0) -> float:
+        """The largest of ``SCALE_LEVELS`` under ``below`` at which frame ``t`` passes, else 0."""
+        if not np.any(self.increments[t]):
+            return 0.0
+        for a in SCALE_LEVELS:
+            if a < below - _SAME and self.check(t, a):
+                return a
+        return 0.0
+
+    def run(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """-> every frame's increments (T, n, 3), kept code (T,), penalised pairs (T,) and FIE (T,); frames
+        given back as the input get counts 0 here (the caller fills in the input's)."""
+        nt = self.increments.shape[0]
+        top = np.array([self.admissible(t) for t in range(nt)])
+        scale = smooth_scales(top, self.half_width)
+        for _ in range(MAX_ROUNDS):
+            lowered = False
+            for t in np.flatnonzero(scale > 0).tolist():
+                if not self.check(t, float(scale[t])):
+                    top[t] = self.admissible(t, below=float(scale[t]))
+                    lowered = True
+            if not lowered:
+                break
+            scale = smooth_scales(top, self.half_width)
+        kept = np.full(nt, KEPT_INPUT, dtype=np.int64)
+        count = np.zeros(nt, dtype=np.int64)
+        fie = np.zeros(nt)
+        for t in range(nt):
+            s = float(scale[t])
+            ok = [p for p in self.passed[t] if p <= s + _SAME] if s > 0 else []
+            if not ok:
+                scale[t] = 0.0
+                continue
+            # The checked scale itself, or after MAX_ROUNDS the largest checked one below it.
+            s = max(ok)
+            scale[t] = s
+            count[t], fie[t] = self.passed[t][s]
+            kept[t] = KEPT_SOLVED if s >= 1.0 - _SAME else KEPT_CHECKED
+        return scale[:, None, None] * self.increments, kept, count, fie
