@@ -173,10 +173,11 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
     rows = []
     for method in methods:
         gflops = matmul_gflops()
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         out, rep = optimize_collisions(motion, character, method=method, model=model, variable_joints=variable,
                                        **options)
         wall = (time.perf_counter() - start) * 1e3 / motion.num_frames
+        cpu = (time.process_time() - cpu) * 1e3 / motion.num_frames
         s = rep.summary()
         mse_src_out = mse_to_source(out, character, src, src_height)
         skate_out = skate(out, character)
@@ -192,7 +193,7 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
                    jerk=jitter(out, motion) if motion.num_frames >= 4 else float("nan"),
                    skate=skate_out / skate_in if skate_in > 0 else (1.0 if skate_out == 0 else float("inf")),
                    ms_per_frame=s["ms_per_frame"], ms_median=float(np.median(rep.ms_per_frame)),
-                   wall_ms=wall, kept=f"{s.get('frames_checked', '-')}/{s.get('frames_input', '-')}",
+                   wall_ms=wall, cpu_ms=cpu, kept=f"{s.get('frames_checked', '-')}/{s.get('frames_input', '-')}",
                    collisions_before=s["collisions_before"], collisions_after=s["collisions_after"],
                    iterations=s["iterations"], detections=s["detections"], load=os.getloadavg()[0],
                    per_frame=dict(ms=np.asarray(rep.ms_per_frame).tolist(),
@@ -227,8 +228,9 @@ def run_old_case(code: Path, case, frames, methods, options) -> list[dict]:
 
 HEADER = ("| target (faces) | input (fps) | method | solver | frames | coll./frame before -> after (removed) | "
           "FIE % before -> after | MSE vs source before -> after (change) | jerk ratio | foot-skate ratio | "
-          "ms/frame mean, median | wall ms/frame | GFLOP/s | new/old ms | iters | det. | kept c/i | load |")
-RULE = "|" + "---|" * 18
+          "ms/frame mean, median | wall ms/frame | CPU ms/frame | GFLOP/s | new/old ms (CPU) | iters | det. | "
+          "kept c/i | load |")
+RULE = "|" + "---|" * 19
 
 
 def format_row(r, old=None) -> str:
@@ -236,10 +238,13 @@ def format_row(r, old=None) -> str:
     if r["mse_src_before"] is not None and r["mse_src_after"] is not None:
         src = f"{r['mse_src_before']:.2e} -> {r['mse_src_after']:.2e} ({r['mse_src_change']:+.1f}%)"
     ratio = f"{r['ms_per_frame'] / old['ms_per_frame']:.2f}" if old and old["ms_per_frame"] > 0 else ""
+    if ratio and r.get("cpu_ms") and old.get("cpu_ms"):
+        ratio += f" ({r['cpu_ms'] / old['cpu_ms']:.2f})"
     return (f"| {r['target']} ({r['faces']}) | {r['input']} ({r['fps']}) | {r['method']} | {r['solver']} | "
             f"{r['frames']} | {r['collisions_before']:.1f} -> {r['collisions_after']:.1f} ({r['removed']:.0f}%) | "
             f"{r['fie_before']:.3f} -> {r['fie_after']:.3f} | {src} | {r['jerk']:.2f} | {r['skate']:.2f} | "
-            f"{r['ms_per_frame']:.1f}, {r['ms_median']:.1f} | {r['wall_ms']:.1f} | {r['gflops']:.0f} | {ratio} | "
+            f"{r['ms_per_frame']:.1f}, {r['ms_median']:.1f} | {r['wall_ms']:.1f} | {r.get('cpu_ms', float('nan')):.1f} | "
+            f"{r['gflops']:.0f} | {ratio} | "
             f"{r['iterations']:.1f} | {r['detections']:.2f} | {r['kept']} | {r['load']:.1f} |")
 
 
@@ -397,6 +402,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-old", action="store_true", help="skip the old per-frame solver")
     ap.add_argument("--per-frame", action="store_true",
                     help="also run the current solver with temporal=False (its per-frame mode)")
+    ap.add_argument("--also", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                    help="also run the current solver with these settings (a row each; repeatable)")
     ap.add_argument("--old-ref", default=OLD_SOLVER_REF, help="git commit of the old solver")
     ap.add_argument("--detect", action="store_true", help="only compare detection algorithms")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -433,6 +440,9 @@ def main(argv=None) -> int:
         variants.append((dict(options, lam=args.low_lambda), f", lam {args.low_lambda:g}", True))
     if args.per_frame:
         variants.append((dict(options, temporal=False), ", per-frame", False))
+    for spec in args.also:
+        extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in spec.split(","))}
+        variants.append((dict(options, **extra), f", {spec}", False))
     for case in cases:
         for opts, suffix, with_old in variants:
             new = run_case(*case, frames, methods, cache, opts)

@@ -70,7 +70,7 @@ class OptimizerSettings:
     foot_weight: float = 50.0
     contact_height: float = 0.03
     freeze_planted_legs: bool = True
-    smooth_frames: float = 1.0
+    smooth_frames: float = 2.0
     fallback_frames: float = 2.0
     temporal: bool = True
     measure: bool = True
