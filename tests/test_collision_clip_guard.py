@@ -1,0 +1,101 @@
+"""The guard over the whole clip (collision/guard.py): scales that never exceed what a frame passes at, ramps
+instead of pops, and no frame with more pairs than its input, on a stub solver whose counts are known."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from moma_rt.runtime.collision.guard import ClipGuard, frame_increments, smooth_increments, smooth_scales
+from moma_rt.runtime.collision.report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED
+from moma_rt.runtime.metrics import mean_jerk
+
+
+class _Counter:
+    """Frame ``t`` under increments ``d`` (the stub's "rotations") has ``pairs(t, |d| / |C_t|)`` pairs."""
+
+    def __init__(self, pairs, increments):
+        self.pairs, self.increments = pairs, increments
+
+    def rotations(self, t, d):
+        return d
+
+    def count(self, t, d):
+        base = np.linalg.norm(self.increments[t])
+        return self.pairs(t, float(np.linalg.norm(d) / base) if base else 0.0), 0.0
+
+
+class _Solver:
+    def __init__(self, pairs, inputs, increments):
+        self.counter = _Counter(pairs, increments)
+        self.inputs = inputs
+        self.detections = np.zeros(len(inputs))
+
+    def input_has_at_least(self, t, k):
+        return self.inputs[t] >= k
+
+
+def _run(pairs, inputs, increments, half_width):
+    solver = _Solver(pairs, inputs, increments)
+    delta, kept, count, _ = ClipGuard(solver, increments, half_width).run()
+    scale = np.linalg.norm(delta.reshape(len(inputs), -1), axis=1) / np.linalg.norm(
+        increments.reshape(len(inputs), -1), axis=1)
+    return scale, kept, count, solver
+
+
+def test_smooth_scales_stay_below_the_admissible_ones_and_ramp():
+    a = np.ones(21)
+    a[10] = 0.25
+    s = smooth_scales(a, 3)
+    assert np.all(s <= a + 1e-12) and s[10] == 0.25
+    assert np.max(np.abs(np.diff(s))) < 0.3      # a ramp, not a step of 0.75
+    assert s[0] == 1.0 and s[-1] == 1.0          # far frames keep all of it
+    assert np.array_equal(smooth_scales(a, 0), a)
+
+
+def test_a_frame_that_cannot_keep_its_correction_takes_its_neighbours_down_smoothly():
+    nt = 24
+    inc = np.ones((nt, 2, 3)) * 0.1
+    inputs = np.full(nt, 10)
+    # Frame 12 has more pairs than its input unless scaled to a quarter; every other frame is fine at any scale.
+    pairs = lambda t, a: 3 if t != 12 or a <= 0.25 + 1e-9 else 30   # noqa: E731
+    scale, kept, count, solver = _run(pairs, inputs, inc, half_width=4)
+    assert np.all(count <= inputs)
+    assert np.isclose(scale[12], 0.25) and kept[12] == KEPT_CHECKED
+    assert kept[0] == KEPT_SOLVED and kept[-1] == KEPT_SOLVED
+    assert np.max(np.abs(np.diff(scale))) < 0.3
+    # Against each frame on its own (the pop), the motion of the scale is far smoother.
+    alone, _, _, _ = _run(pairs, inputs, inc, half_width=0)
+    assert np.isclose(alone[11], 1.0) and np.isclose(alone[12], 0.25)
+    assert mean_jerk(scale[:, None, None], 1.0) < 0.5 * mean_jerk(alone[:, None, None], 1.0)
+
+
+def test_neighbours_that_fail_at_their_smooth_scale_drop_a_level_and_no_frame_gets_worse():
+    nt = 16
+    inc = np.ones((nt, 1, 3))
+    inputs = np.full(nt, 5)
+    # Frame 8 passes only at 0 (the input); frames 6, 7 fail at every scale strictly between 0.3 and 1.
+    def pairs(t, a):
+        if t == 8:
+            return 9 if a > 0 else 5
+        if t in (6, 7) and 0.3 < a < 1.0 - 1e-9:
+            return 9
+        return 1
+    scale, kept, count, solver = _run(pairs, inputs, inc, half_width=3)
+    assert kept[8] == KEPT_INPUT and scale[8] == 0.0
+    assert np.all(count[kept != KEPT_INPUT] <= inputs[kept != KEPT_INPUT])
+    for t in (6, 7):
+        assert scale[t] <= 0.3 or np.isclose(scale[t], 1.0)
+    assert np.all(solver.detections >= 1)
+
+
+def test_increments_are_smoothed_on_key_frames_and_interpolated_between():
+    rng = np.random.default_rng(0)
+    solved = rng.standard_normal((10, 2, 3))
+    soft = smooth_increments(solved, 2.0)
+    assert soft.shape == solved.shape
+    assert mean_jerk(soft, 1.0) < 0.2 * mean_jerk(solved, 1.0)
+    assert np.array_equal(smooth_increments(solved, 0.0), solved)
+    keys = np.arange(0, 37, 4)
+    full = frame_increments(keys, solved[:keys.shape[0]], 37)
+    assert np.array_equal(full[keys], solved[:keys.shape[0]])
+    assert full.shape == (37, 2, 3)
