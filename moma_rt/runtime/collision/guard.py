@@ -7,8 +7,9 @@ Once every key frame is solved, each output frame ``t`` gets ``a_t * C_t``:
 - ``a``: the correction's scale, in [0, 1]. A frame's *admissible* scale is the first of ``SCALE_LEVELS``
   (1, 0.75, 0.5, 0.25) at which it has no more penalised pairs than the input frame, else 0 (the input, to the
   bit). Taken frame by frame that would pop (a frame at 0.25 between frames at 1 is a step in the motion), so the
-  scales are made smooth over time: the admissible scales' running minimum over ``fallback_frames`` key frames on
-  either side, under a Gaussian of half that width, and never above the frame's own admissible scale. A frame whose
+  scales are made smooth over time: the admissible scales' lower envelope that rises by at most
+  ``1 / (fallback_frames + 1)`` per key frame, under a Gaussian of half ``fallback_frames``, and never above
+  the frame's own admissible scale. A frame whose
   smooth scale differs from every scale it passed at is checked there; where that check fails its admissible
   scale drops a level and the curve is made again, until every frame is checked (each round lowers some scale
   by a level, so it ends; after ``MAX_ROUNDS`` an unchecked frame takes its largest checked scale below).
@@ -49,14 +50,24 @@ def frame_increments(keys: np.ndarray, key_increments: np.ndarray, nt: int) -> n
     return out
 
 
+def _envelope(a: np.ndarray, slope: float) -> np.ndarray:
+    """The largest curve below ``a`` that changes by at most ``slope`` per frame: min over s of
+    ``a_s + slope |t - s|``, from the left and from the right. (T,) -> (T,)"""
+    ramp = np.arange(a.shape[0]) * slope
+    left = ramp + np.minimum.accumulate(a - ramp)
+    right = -ramp + np.minimum.accumulate((a + ramp)[::-1])[::-1]
+    return np.minimum(left, right)
+
+
 def smooth_scales(admissible: np.ndarray, half_width: int) -> np.ndarray:
-    """Scales that change smoothly over time and never exceed ``admissible``: its running minimum over
-    ``half_width`` frames on either side under a Gaussian of ``half_width / 2`` frames. (T,) -> (T,)"""
+    """Scales that change smoothly over time and never exceed ``admissible``: its lower envelope with slope
+    ``1 / (half_width + 1)`` per frame, its corners rounded by a Gaussian of ``half_width / 2`` frames, capped
+    by ``admissible`` and brought back under the slope. (T,) -> (T,)"""
     if half_width <= 0 or admissible.shape[0] < 2:
         return admissible.copy()
-    low = minimum_filter1d(admissible, 2 * half_width + 1, mode="nearest")
-    soft = gaussian_filter1d(low, half_width / 2.0, mode="nearest", truncate=3.0)
-    return np.minimum(soft, admissible)
+    slope = 1.0 / (half_width + 1)
+    soft = gaussian_filter1d(_envelope(admissible, slope), half_width / 2.0, mode="nearest", truncate=3.0)
+    return _envelope(np.minimum(soft, admissible), slope)
 
 
 class ClipGuard:
