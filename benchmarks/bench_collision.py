@@ -12,7 +12,8 @@ canonical T-pose filtered). Per case and method it reports:
   paper's "MSE to the ground truth rises" measure);
 - the jerk ratio (mean joint jerk, third difference of joint positions, of the output over the input's) and
   the foot-skate ratio (``metrics.foot_skate`` of the output over the input's);
-- milliseconds per frame of the optimisation, the wall time of the whole call per frame, and collisions per
+- milliseconds per frame of the optimisation, the wall time and the CPU time (process time, less disturbed
+  by other load) of the whole call per frame, and collisions per
   frame; the machine's numpy fp32 matmul GFLOP/s measured beside every timing;
 - frames the guard handed back as the best checked candidate or as the input.
 
@@ -244,7 +245,7 @@ def format_row(r, old=None) -> str:
             f"{r['frames']} | {r['collisions_before']:.1f} -> {r['collisions_after']:.1f} ({r['removed']:.0f}%) | "
             f"{r['fie_before']:.3f} -> {r['fie_after']:.3f} | {src} | {r['jerk']:.2f} | {r['skate']:.2f} | "
             f"{r['ms_per_frame']:.1f}, {r['ms_median']:.1f} | {r['wall_ms']:.1f} | {r.get('cpu_ms', float('nan')):.1f} | "
-            f"{r['gflops']:.0f} | {ratio} | "
+            f"{r['gflops']:.1f} | {ratio} | "
             f"{r['iterations']:.1f} | {r['detections']:.2f} | {r['kept']} | {r['load']:.1f} |")
 
 
