@@ -339,7 +339,13 @@ class FakeRay:
                 ray.most_in_flight = max(ray.most_in_flight, sum(len(q) for q in ray.queues.values()))
                 return ref
 
-        return type("Actor", (), {"run": Method()})()
+        class Probe:  # a restarted actor answers at once
+            def remote(self):
+                ref = object()
+                ray.results[ref] = ("ok", index)
+                return ref
+
+        return type("Actor", (), {"run": Method(), "pid": Probe()})()
 
     def wait(self, refs, num_returns=1, timeout=None):
         done = [r for r in refs if r in self.results]

@@ -7,8 +7,8 @@ Only the execution differs from the local engine: the plan, the up-to-date rule,
 - **Actors.** ``workers`` actors, each reserving ``threads`` CPUs and running :func:`init_worker` once (an
   onnxruntime session with ``threads`` intra-op threads, the run's target read once). Actors are spread over
   the cluster's nodes. Ray restarts a dead actor (``max_restarts``), which sets itself up again.
-- **Back-pressure.** At most ``IN_FLIGHT_PER_ACTOR`` clips are queued on an actor (2: the next clip is
-  already there when one finishes), so a 50,000-clip batch holds 2 x workers tasks in Ray at a time.
+- **Back-pressure.** At most ``IN_FLIGHT_PER_ACTOR`` clips are sent to an actor (1), so a 50,000-clip
+  batch holds one task per worker in Ray at a time.
 - **Deaths.** An actor executes its clips in order, so when it dies the oldest unfinished clip sent to it is
   the one it held: that clip is retried once (on whichever actor is free) and named in the report's
   ``retried``; the clips queued behind it are sent again without counting as a try. A clip whose actor dies
@@ -29,9 +29,14 @@ from typing import Callable, Iterator
 from ..errors import MomaError
 from .batch_plan import BatchSettings, Job
 
-IN_FLIGHT_PER_ACTOR = 2
+# One clip per actor at a time: when an actor dies, the clip it held is then known for certain. (With two
+# queued, Ray's errors did not say which one was running: a clip queued behind a crash was sometimes
+# blamed.) The cost is one scheduler round trip per clip, small beside a clip's retarget.
+IN_FLIGHT_PER_ACTOR = 1
 MAX_RESTARTS = 3      # per actor; Ray restarts it this many times after a death
 TRIES = 2             # a clip whose actor dies is tried once more
+PROBE_WAIT_S = 0.2    # between probes of an actor Ray is restarting
+SETTLE_S = 10.0       # for the calls to a dead actor to resolve
 
 
 def import_ray():
@@ -129,15 +134,25 @@ def run_on_ray(todo: list[Job], settings: BatchSettings, *, work: Callable, addr
             ray.shutdown()
 
 
+def _is_restarting(ray, exc: BaseException) -> bool:
+    """Ray refused the call because the actor is being restarted: the clip never ran there."""
+    return isinstance(exc, ray.exceptions.ActorUnavailableError) and "restarting" in str(exc)
+
+
 def _drive(ray, actors: list, todo: list[Job], stats: RayStats) -> Iterator[dict]:
     queue: deque[Attempt] = deque(Attempt(job, -1, 0, 1) for job in todo)
     alive = [True] * len(actors)
     deaths = [0] * len(actors)
     pending: dict = {}                      # ObjectRef -> Attempt
     on_actor: list[list] = [[] for _ in actors]  # refs sent to each actor, oldest first
+    # After a death an actor gets no clip until it answers a probe: while Ray restarts it, calls to it are
+    # refused ("the actor is restarting"), which must not count as the queued clips' tries.
+    probes: dict = {}                       # ObjectRef -> actor index
     counter = 0
-    while queue or pending:
-        for i, actor in enumerate(actors):  # fill every live actor up to its depth
+    while queue or pending or probes:
+        for i, actor in enumerate(actors):  # fill every live, ready actor up to its depth
+            if i in probes.values():
+                continue
             while alive[i] and queue and len(on_actor[i]) < IN_FLIGHT_PER_ACTOR:
                 attempt = queue.popleft()
                 counter += 1
@@ -145,14 +160,25 @@ def _drive(ray, actors: list, todo: list[Job], stats: RayStats) -> Iterator[dict
                 ref = actor.run.remote(attempt.job)
                 pending[ref] = attempt
                 on_actor[i].append(ref)
-        if not pending:  # clips left and no actor to run them
+        if not pending and not probes:  # clips left and no actor to run them
             while queue:
                 attempt = queue.popleft()
                 yield {"source": attempt.job.label,
                        "error": "not run: every Ray actor died more often than it may be restarted"}
             return
-        ready, _ = ray.wait(list(pending), num_returns=1)
+        ready, _ = ray.wait(list(pending) + list(probes), num_returns=1)
         ref = ready[0]
+        if ref in probes:
+            index = probes.pop(ref)
+            try:
+                ray.get(ref)
+            except Exception as exc:  # noqa: BLE001 - still restarting, or dead for good
+                if _is_restarting(ray, exc):
+                    time.sleep(PROBE_WAIT_S)
+                    probes[actors[index].pid.remote()] = index
+                else:
+                    alive[index] = False
+            continue
         attempt = pending[ref]
         try:
             entry = ray.get(ref)
@@ -162,7 +188,16 @@ def _drive(ray, actors: list, todo: list[Job], stats: RayStats) -> Iterator[dict
                 on_actor[attempt.actor].remove(ref)
                 yield {"source": attempt.job.label, "error": f"internal error: {exc!r}"}
                 continue
-            yield from _actor_died(ray, attempt.actor, pending, on_actor, queue, alive, deaths, stats, exc)
+            index = attempt.actor
+            if _is_restarting(ray, exc) and on_actor[index] and on_actor[index][0] == ref:
+                # Refused, not run: the clips sent to the restarting actor go back, no try counted.
+                back = [pending.pop(r) for r in on_actor[index]]
+                on_actor[index].clear()
+                queue.extendleft(reversed([Attempt(a.job, -1, 0, a.tries, a.first_death) for a in back]))
+            else:
+                yield from _actor_died(ray, index, pending, on_actor, queue, alive, deaths, stats, exc)
+            if alive[index]:
+                probes[actors[index].pid.remote()] = index
             continue
         pending.pop(ref)
         on_actor[attempt.actor].remove(ref)
@@ -182,10 +217,14 @@ def _actor_died(ray, index: int, pending: dict, on_actor: list[list], queue: deq
         alive[index] = False
     how = _describe_death(exc)
     again: list[Attempt] = []  # the held clip first, then those queued behind it, in their order
-    for ref in list(on_actor[index]):  # oldest first
+    refs = list(on_actor[index])
+    # Every call to a dead actor resolves soon (a value or an error); a result still in transit when the
+    # death was seen would otherwise be taken for the held clip.
+    settled = set(ray.wait(refs, num_returns=len(refs), timeout=SETTLE_S)[0])
+    for ref in refs:  # oldest first
         attempt = pending.pop(ref)
         entry = None
-        if ray.wait([ref], timeout=0)[0]:
+        if ref in settled:
             try:
                 entry = ray.get(ref)  # finished before the actor died
             except Exception:  # noqa: BLE001 - died with the actor
