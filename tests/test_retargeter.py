@@ -437,3 +437,32 @@ def test_observed_outputs_of_the_network_never_reach_the_served_motion():
     # Without keep_observed the noise is served, so the check above can fail.
     c = predict_slot_rotations(noisy, rot, observed, static, keep_observed=False)
     assert np.abs(c - b).max() > 0.1
+
+
+def test_per_frame_gaps_are_served_interpolated_and_absent_slots_by_the_network():
+    """gaps="interpolate": a slot the clip has in other frames is served as the heuristic fill's temporal
+    interpolation wherever it is missing; a slot missing from every frame is the network's."""
+    from moma_rt.fills import heuristic_fill
+    from moma_rt import features
+    motion = load_motion(real_path(*BANDAI_WALK)).slice(0, 60)
+    src = canonical_rig(motion.skeleton, motion=motion)
+    rot = src.slot_rotations(motion)
+    slots = default_slots()
+    hand, foot = slots.index("hand_l"), slots.index("foot_r")
+    observed = np.broadcast_to(src.present, rot.shape[:2]).copy()
+    observed[::3, hand] = False  # per-frame gaps
+    observed[:, foot] = False  # absent from the whole clip
+    static = np.zeros((slots.num_slots, 4))
+    noisy = _ObservedNoiseModel(16, 0.0)
+    noisy.run = lambda r, m, s: quat.normalize(np.random.default_rng(1).normal(size=r.shape)).astype(np.float32)
+    noisy.info = SimpleNamespace(slots=slots, fills_input=True, mean_local_array=lambda: None)
+    out = predict_slot_rotations(noisy, rot, observed, static, smooth_frames=0)
+    yaw = features.heading(rot[:, slots.index("hips")])
+    given = features.remove_heading(rot, yaw).astype(np.float32)
+    fill = heuristic_fill(np.where(observed[..., None], given, 0.0).astype(np.float32), observed, slots, None)
+    expect = features.add_heading(fill.astype(np.float64), yaw)
+    np.testing.assert_allclose(quat.angle(quat.mul(quat.conj(out[:, hand]), expect[:, hand])), 0, atol=1e-5)
+    # The absent slot is the (noisy) network's: far from the fill. With gaps="network" the gaps are too.
+    assert quat.angle(quat.mul(quat.conj(out[:, foot]), expect[:, foot])).mean() > 0.3
+    net = predict_slot_rotations(noisy, rot, observed, static, smooth_frames=0, gaps="network")
+    assert quat.angle(quat.mul(quat.conj(net[::3, hand]), expect[::3, hand])).mean() > 0.3

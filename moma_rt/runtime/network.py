@@ -26,7 +26,8 @@ SMOOTH_FRAMES = 1.0
 
 def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, observed: np.ndarray,
                            target_static: np.ndarray, *, keep_observed: bool = True, batch_size: int = 16,
-                           hop: int | None = None, smooth_frames: float | None = None) -> np.ndarray:
+                           hop: int | None = None, smooth_frames: float | None = None,
+                           gaps: str = "interpolate") -> np.ndarray:
     """Canonical per-slot rotations of the target for every frame.
 
     Args:
@@ -35,6 +36,11 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         observed: slots the source has, (S,) bool, or per frame (T, S) bool (masked reconstruction).
         target_static: the target's static token. (S, 4)
         keep_observed: observed slots keep their input rotation; the network fills the others.
+        gaps: with a per-frame ``observed`` and ``keep_observed``, how a slot the clip has in other frames is
+            filled where it is missing: "interpolate" serves the temporal interpolation of the heuristic
+            fill (on held-out clips the model v2 network was 1.1-2.2x worse than it there, Table 4
+            per-frame), "network" serves the network's correction of it. Slots missing from every frame
+            are the network's either way.
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
@@ -60,6 +66,12 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         clip_fill = heuristic_fill(np.where(observed[..., None], given, 0.0).astype(np.float32), observed, slots,
                                    mean_local).astype(np.float32)
         del given
+    if gaps not in ("interpolate", "network"):
+        raise ValueError(f"gaps must be 'interpolate' or 'network', not {gaps!r}")
+    # Slot-frames served as the input gives them: observed ones, and interpolated gaps of slots seen elsewhere.
+    served_as_input = observed
+    if keep_observed and gaps == "interpolate" and clip_fill is not None:
+        served_as_input = observed | observed.any(axis=0)[None]
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length
     static = np.broadcast_to(target_static.astype(np.float32), (batch_size, s, 4))
@@ -84,7 +96,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             # Observed slots are served as given, so the cross-fade and the smoothing of their neighbours
             # read the given rotation there too, not the network's (a model trained on the served output
             # leaves its observed outputs untrained).
-            out = np.where(win_mask[..., None] > 0, win_rot, out)
+            given_here = win_mask > 0 if served_as_input is observed else served_as_input[lo:hi][local]
+            out = np.where(given_here[..., None], win_rot, out)
         for i, start in enumerate(starts):
             seg = out[i].astype(np.float64)
             sl = slice(int(start), int(start) + length)
@@ -109,6 +122,9 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             given = features.remove_heading(slot_rotations[sl], yaw[sl])
             keep = np.broadcast_to(observed if observed.ndim == 1 else observed[sl], given.shape[:2])
             pred[keep] = given[keep]
+            if served_as_input is not observed:
+                gap = served_as_input[sl] & ~observed[sl]
+                pred[gap] = clip_fill[sl][gap]
         acc[sl] = features.add_heading(pred, yaw[sl])
     return acc
 
