@@ -91,7 +91,7 @@ def _frames(text: str):
 
 
 def _preview(args) -> int:
-    from .runtime.preview import preview_files
+    from .preview import preview_files
 
     warnings.simplefilter("ignore", UserWarning)
     info = preview_files(args.result, args.png, target=args.target, source=args.source, source_clip=args.source_clip,

@@ -13,9 +13,9 @@ import pytest
 from moma_rt import quat
 from moma_rt.errors import ClipNotFoundError, MomaError
 from moma_rt.slots import default_slots
-from moma_rt.runtime.eval import protocols, selection
-from moma_rt.runtime.eval.cli import main
-from moma_rt.runtime.eval.selection import (DEFAULT_PLAN, QUICK_PLAN, HeldOutSplit, classify_pair, limbs,
+from moma_rt.evaluation import protocols, selection
+from moma_rt.evaluation.cli import main
+from moma_rt.evaluation.selection import (DEFAULT_PLAN, QUICK_PLAN, HeldOutSplit, classify_pair, limbs,
                                             resolve_characters, resolve_clips)
 from tests.runtime_fixtures import tiny_checkpoint, tiny_model  # noqa: F401  (fixtures)
 
@@ -309,8 +309,8 @@ def test_unknown_clip_is_an_error_naming_the_pattern(tiny_model, tmp_path, data,
 
 
 def test_missing_matplotlib_is_a_clear_error(monkeypatch):
-    from moma_rt.runtime.eval import plots
+    from moma_rt import figures
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(MomaError, match="matplotlib"):
-        plots.pyplot()
+        figures.pyplot()

@@ -10,7 +10,7 @@ import pytest
 from moma_rt import quat
 from moma_rt.cli import main as moma_rt_main
 from moma_rt.motion import Motion
-from moma_rt.runtime import preview
+from moma_rt import preview
 
 pytest.importorskip("matplotlib")
 

@@ -1,6 +1,8 @@
 """The runtime works with torch absent: ``import moma_rt``, the Retargeter with the optimizer and the
-``moma-retarget`` CLI run in a subprocess where importing torch raises ImportError. And statically: no module
-outside ``moma_rt/export`` imports torch."""
+``moma-retarget`` CLI run in a subprocess where importing torch raises ImportError. Importing the serving
+package loads neither torch nor matplotlib nor the tools (``moma_rt.evaluation``, ``moma_rt.preview``). And
+statically: no module outside ``moma_rt/export`` imports torch, and nothing under ``moma_rt/runtime`` imports
+the tools or the export side."""
 
 from __future__ import annotations
 
@@ -67,6 +69,37 @@ def test_library_runs_without_torch(tiny_model, no_torch_env, tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert proc.stdout.startswith("ok")
     assert (tmp_path / "out.glb").stat().st_size > 0
+
+
+SERVING_IMPORT = textwrap.dedent('''
+    import sys
+    import moma_rt.runtime
+    import moma_rt.runtime.cli, moma_rt.runtime.retargeter, moma_rt.runtime.collision, moma_rt.runtime.batch
+    {extra}
+    heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "matplotlib"))
+    tools = sorted(m for m in sys.modules if m.startswith(("moma_rt.evaluation", "moma_rt.preview",
+                                                           "moma_rt.figures", "moma_rt.export.")))
+    print("heavy", heavy)
+    print("tools", tools)
+''')
+
+
+def test_serving_imports_neither_torch_nor_matplotlib():
+    # Not blocked: torch and matplotlib are installed here, so this fails if anything on the serving path
+    # imports them (directly or through the tools). The CLI's parser is built too (its --help path).
+    pytest.importorskip("matplotlib")
+    proc = run([sys.executable, "-c", SERVING_IMPORT.format(extra="moma_rt.runtime.cli.parser()")])
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "heavy []" in proc.stdout.splitlines(), proc.stdout
+    assert "tools []" in proc.stdout.splitlines(), proc.stdout
+
+
+def test_the_serving_import_check_sees_matplotlib():
+    # The check above would see a heavy import: importing the preview tool's figures does load matplotlib.
+    pytest.importorskip("matplotlib")
+    proc = run([sys.executable, "-c", SERVING_IMPORT.format(extra="import moma_rt.figures as f; f.pyplot()")])
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "matplotlib" in proc.stdout.splitlines()[0] and "moma_rt.figures" in proc.stdout.splitlines()[1]
 
 
 def test_cli_demo_runs_without_torch(tiny_model, no_torch_env, tmp_path):
@@ -143,3 +176,28 @@ def test_no_module_outside_export_imports_torch():
     assert not offenders, f"torch imported outside moma_rt/export: {offenders}"
     # And the export package does import it: the check looks at the right tree.
     assert torch_imports((PACKAGE_DIR / "export" / "train.py").read_text(encoding="utf-8"))
+
+
+def test_runtime_imports_no_tools_and_no_export():
+    """The serving package (``moma_rt/runtime``) stands alone: it never imports the evaluation, the preview,
+    matplotlib helpers or the torch side, at module level or inside functions."""
+    tools = ("evaluation", "preview", "figures", "export")
+    offenders = {}
+    for p in sorted((PACKAGE_DIR / "runtime").rglob("*.py")):
+        rel = p.relative_to(PACKAGE_DIR)
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom):
+                if node.level == 0:
+                    target = node.module or ""
+                else:  # resolve the relative import against the module's package
+                    base = list(("moma_rt",) + rel.parts[:-1])[: len(rel.parts) + 1 - node.level]
+                    target = ".".join(base + ([node.module] if node.module else []))
+                names = [target] + [f"{target}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            if any(n.split(".")[:2] in (["moma_rt", t] for t in tools) or n.split(".")[0] == "matplotlib"
+                   for n in names):
+                offenders.setdefault(str(rel), []).append(node.lineno)
+    assert not offenders, f"the serving package imports tools: {offenders}"

@@ -25,17 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ... import features, quat
-from ...fills import heuristic_fill
-from ...baseline import ground_offset, retarget_copy, same_rig, scale_root_motion
-from ...canonical import CanonicalRig, canonical_rig
-from ...character import Character
-from ...errors import MomaError
-from ...motion import Motion, remove_joints
-from ...slots import SlotMapping, default_slots
-from .. import metrics
-from ..retargeter import Retargeter, build_collision_model, variable_joints
-from ..session import ModelSession
+from .. import features, quat
+from ..fills import heuristic_fill
+from ..baseline import ground_offset, retarget_copy, same_rig, scale_root_motion
+from ..canonical import CanonicalRig, canonical_rig
+from ..character import Character
+from ..errors import MomaError
+from ..motion import Motion, remove_joints
+from ..slots import SlotMapping, default_slots
+from ..runtime import metrics
+from ..runtime.retargeter import Retargeter, build_collision_model, variable_joints
+from ..runtime.session import ModelSession
 from .selection import CLASSES, CharacterRef, ClipRef, chain_of, classify_pair, pair_difference
 
 MASK_COUNTS = (5, 8, 10, 15)
@@ -360,7 +360,7 @@ def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
     """Protocol P2 (Table 4): masked reconstruction on each clip's own rig, at the model's frame rate, in two
     forms: ``per-frame`` (k slots drawn at random in every frame: mocap cleanup) and ``whole-clip`` (k slots
     absent for the whole clip: a poorer skeleton, where interpolation over time cannot help)."""
-    from ..network import predict_slot_rotations
+    from ..runtime.network import predict_slot_rotations
 
     slots = default_slots()
     hips = slots.index("hips")
@@ -459,7 +459,7 @@ def run_p3(clips: list[ClipRef], characters: list[CharacterRef], ctx: EvalContex
 
     ``focus`` (source key, target key) is the pair the lambda sweep, the collision plot and the contact
     sheet use; when it is not among the pairs, the cross-character pair with the highest FIE of MoMa."""
-    from ..collision import frame_collisions, optimize_collisions
+    from ..runtime.collision import frame_collisions, optimize_collisions
 
     slots = default_slots()
     pairs: list[dict] = []
@@ -598,7 +598,7 @@ def optimizer_by_target(pairs: list[dict]) -> list[dict]:
 
 def run_lambda_sweep(keep: dict, ctx: EvalContext, lambdas, methods) -> dict:
     """The lambda trade-off on one pair: MSE (against the pair's reference) and FIE of MoMa + optimizer."""
-    from ..collision import frame_collisions, optimize_collisions
+    from ..runtime.collision import frame_collisions, optimize_collisions
 
     if not keep:
         return {}
@@ -652,7 +652,7 @@ def run_p4(clip: ClipRef, target: CharacterRef | None, ctx: EvalContext, frames:
 
     The clip's frames are repeated up to ``frames`` frames so the timing covers many windows.
     """
-    from ..network import predict_slot_rotations
+    from ..runtime.network import predict_slot_rotations
 
     session = ctx.retargeter.session
     slots = session.info.slots
@@ -709,7 +709,7 @@ def _torch_speed(batches, ort_first, frames: int, repeats: int, checkpoint: Path
         return {"skipped": "torch is not installed"}
     if checkpoint is None or not checkpoint.is_file():
         return {"skipped": f"no checkpoint beside {model_path} (give --checkpoint)"}
-    from ...export.speed import eager_runner
+    from ..export.speed import eager_runner
 
     try:
         run_one = eager_runner(checkpoint, threads)

@@ -1,6 +1,6 @@
 """``moma-eval``: protocols P1 to P4 of DESIGN.md on a data folder, as Markdown tables, JSON and plots.
 
-    >>> from moma_rt.runtime.eval import main
+    >>> from moma_rt.evaluation import main
     >>> main(["--quick", "--model", "tiny.onnx", "--out", "eval_out"])
 
 - :mod:`.selection`: the held-out split, the written-down plan, pair classes from slot sets;

@@ -1,7 +1,6 @@
 """Plots of ``moma-eval``: the lambda trade-off and collisions per frame, PNG through matplotlib's Agg.
 
-matplotlib is an evaluation dependency (the ``dev`` extra), not a runtime one: it is imported on first use,
-and a missing matplotlib is a clear :class:`MomaError`.
+matplotlib is imported on first use through :mod:`moma_rt.figures`.
 """
 
 from __future__ import annotations
@@ -10,29 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import MomaError
-from ...io.atomic import atomic_path
-
-
-def pyplot():
-    """matplotlib.pyplot on the Agg backend (no display), or a MomaError saying how to get it."""
-    try:
-        import matplotlib
-    except ImportError:
-        raise MomaError("the plots need matplotlib, which is not installed: pip install 'moma-rt[dev]' "
-                        "(or pass --no-plots)") from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
-    """Write a figure as PNG atomically and close it."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
-    pyplot().close(fig)
-    return path
+from ..figures import pyplot, save_figure
 
 
 def lambda_plot(sweep: dict, path: str | Path) -> Path:

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import ClipNotFoundError, MomaError
-from ...paths import PACKAGE_DIR
-from ...slots import SlotSet
+from ..errors import ClipNotFoundError, MomaError
+from ..paths import PACKAGE_DIR
+from ..slots import SlotSet
 
 SPLIT_FILE = PACKAGE_DIR / "models" / "split_v1.json"
 
@@ -117,7 +117,7 @@ class ClipRef:
     clip: str | None = None
 
     def load(self):
-        from ...io import load_motion
+        from ..io import load_motion
         return load_motion(self.path, clip=self.clip)
 
 
@@ -127,7 +127,7 @@ class CharacterRef:
     path: Path
 
     def load(self):
-        from ...io import load_character
+        from ..io import load_character
         return load_character(self.path)
 
 
@@ -157,7 +157,7 @@ def resolve_clips(patterns, data: Path, unmatched: list[str] | None = None) -> l
     A pattern that matches nothing raises ClipNotFoundError, or, given an ``unmatched`` list, is appended
     to it (the split's patterns: a stale entry should be reported, not stop the evaluation).
     """
-    from ...io import list_clips
+    from ..io import list_clips
 
     out: list[ClipRef] = []
     seen = set()

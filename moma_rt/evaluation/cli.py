@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import MomaError
-from ...io.atomic import write_text_atomic
-from ...paths import REPO_ROOT, data_dir
+from ..errors import MomaError
+from ..io.atomic import write_text_atomic
+from ..paths import REPO_ROOT, data_dir
 from .protocols import EvalContext, EvalPlan, run_all
 from .selection import DEFAULT_PLAN, QUICK_PLAN, HeldOutSplit, resolve_characters, resolve_clips
 from .tables import all_tables
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     log = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     try:
         if not args.no_plots:
-            from .plots import pyplot
+            from ..figures import pyplot
             pyplot()  # fail now, not after the protocols, when matplotlib is missing
         if not data.is_dir():
             raise MomaError("data folder not found (set MOMA_DATA or pass --data)", path=data)

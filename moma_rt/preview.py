@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import quat
-from ..canonical import canonical_rig
-from ..character import Character
-from ..errors import InvalidDataError
-from ..motion import Motion
+from . import quat
+from .canonical import canonical_rig
+from .character import Character
+from .errors import InvalidDataError
+from .motion import Motion
 
 SKIN = np.array([0.74, 0.76, 0.80])
 RED = np.array([0.90, 0.08, 0.08])
@@ -203,7 +203,7 @@ def render_contact_sheet(path: str | Path, character: Character, motions: dict[s
     Returns:
         what was drawn: frame indices, colliding pairs and FIE per row and frame, seconds.
     """
-    from .eval.plots import pyplot, save_figure
+    from .figures import pyplot, save_figure
 
     t0 = time.perf_counter()
     if isinstance(motions, Motion):
@@ -217,7 +217,7 @@ def render_contact_sheet(path: str | Path, character: Character, motions: dict[s
                                    f"{character.skeleton.num_joints}")
     idx = pick_frames(first.num_frames, frames)
     if collision_model is None:
-        from .retargeter import build_collision_model
+        from .runtime.retargeter import build_collision_model
 
         collision_model = build_collision_model(character, canonical_rig(character.skeleton))
     faces = np.asarray(character.faces, dtype=np.int64)
@@ -344,7 +344,7 @@ def preview_files(result: str | Path, png: str | Path, *, target: str | Path | N
         clip: which clip of a glTF ``result`` (default the first: the writer puts the retargeted clip before
             the character file's own); ``source_clip``: which clip of a glTF ``source`` (default the first).
     """
-    from ..io import list_clips, load_character, load_motion
+    from .io import list_clips, load_character, load_motion
 
     result = Path(result)
     if clip is None and result.suffix.lower() in (".glb", ".gltf"):
@@ -364,7 +364,7 @@ def preview_files(result: str | Path, png: str | Path, *, target: str | Path | N
     if before is not None:
         motions["without optimization"] = load_motion(before)
     elif src is not None:
-        from .retargeter import Retargeter
+        from .runtime.retargeter import Retargeter
 
         motions["without optimization"] = Retargeter(model).retarget(src, character, optimize=False,
                                                                      method=method).motion
