@@ -15,8 +15,7 @@ from .errors import (ClipNotFoundError, InvalidDataError, LimitError, MappingErr
 from .io import list_clips, load_character, load_motion, save_motion
 from .motion import Motion
 from .skeleton import Skeleton
-
-__version__ = "0.1.0"
+from .version import __version__
 
 __all__ = [
     "Character", "ClipNotFoundError", "InvalidDataError", "LimitError", "MappingError", "MissingSkinError", "ModelError",

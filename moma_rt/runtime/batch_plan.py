@@ -29,6 +29,7 @@ from pathlib import Path
 
 from ..errors import MomaError
 from ..io import list_clips
+from ..version import __version__
 
 MOTION_SUFFIXES = (".bvh", ".npz", ".glb", ".gltf", ".fbx", ".txt", ".json")
 FORMATS = ("bvh", "glb", "npz")
@@ -175,7 +176,6 @@ def plan_jobs(sources: list[str], out: str | Path, fmt: str, shard: tuple[int, i
 
 def settings_fingerprint(settings: BatchSettings) -> str:
     """What decides an output besides its source: changing any of it makes outputs out of date."""
-    from .. import __version__
     keys = {k: getattr(settings, k) for k in ("target", "format", "model", "optimize", "lam", "method", "mapping")}
     keys["version"] = __version__
     return hashlib.sha1(json.dumps(keys, sort_keys=True, default=str).encode()).hexdigest()[:16]
