@@ -213,6 +213,24 @@ def to_euler(q: np.ndarray, order: str, degrees: bool = False) -> np.ndarray:
     return np.rad2deg(out) if degrees else out
 
 
+def continuity_signs(q: np.ndarray) -> np.ndarray:
+    """Signs (+1 or -1) that put each track of ``q`` in one hemisphere along axis 0 (time): frame t's sign
+    flips when ``q[t]`` and ``q[t-1]`` point into opposite hemispheres, so ``q * signs[..., None]`` has
+    ``dot(q'[t], q'[t-1]) >= 0`` throughout; the first frame keeps its sign. (T, ..., 4) -> (T, ...)"""
+    q = np.asarray(q)
+    if len(q) < 2:
+        return np.ones(q.shape[:-1])
+    flips = np.sum(q[1:] * q[:-1], axis=-1) < 0
+    return np.concatenate([np.ones((1,) + flips.shape[1:]), np.cumprod(np.where(flips, -1.0, 1.0), axis=0)])
+
+
+def continuous(q: np.ndarray) -> np.ndarray:
+    """``q`` with its signs flipped so consecutive frames (axis 0) stay in one hemisphere: the same rotations,
+    a track without sign jumps (for interpolation and filtering). (T, ..., 4) -> (T, ..., 4)"""
+    q = np.asarray(q)
+    return q * continuity_signs(q)[..., None]
+
+
 def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray | float) -> np.ndarray:
     """Spherical interpolation along the shortest arc; ``t`` broadcasts against (...). -> (..., 4)."""
     a = np.asarray(a, dtype=np.float64)

@@ -9,7 +9,8 @@ import trimesh
 
 from moma_rt import quat
 from moma_rt.demo import _capsule_table, demo_character, demo_motion
-from moma_rt.io.gltf import list_gltf_clips, read_gltf_character, read_gltf_motion, write_glb
+from moma_rt.io.gltf import list_gltf_clips, read_gltf_character, read_gltf_motion
+from moma_rt.io.gltf_write import write_glb
 
 EXPECTED_NAMES = (
     ["Hips", "Spine", "Spine1", "Spine2", "Neck", "Head", "HeadTop_End"]

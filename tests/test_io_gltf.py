@@ -20,7 +20,8 @@ from moma_rt import quat
 from moma_rt.character import Character
 from moma_rt.errors import ClipNotFoundError, InvalidDataError, MissingSkinError, MomaError, ParseError
 from moma_rt.io import list_clips, load_character, load_motion, save_motion
-from moma_rt.io.gltf import list_gltf_clips, read_gltf_character, read_gltf_motion, write_glb
+from moma_rt.io.gltf import list_gltf_clips, read_gltf_character, read_gltf_motion
+from moma_rt.io.gltf_write import write_glb
 from moma_rt.motion import Motion
 
 from conftest import real_path

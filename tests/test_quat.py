@@ -91,3 +91,26 @@ def test_align_frames():
 def test_xyzw_conversion():
     q = random_quats(5)
     np.testing.assert_array_equal(quat.from_xyzw(quat.to_xyzw(q)), q)
+
+
+def test_continuous_removes_sign_jumps_and_keeps_rotations():
+    # A slow turn about Y (T, J=2, 4) with random signs per frame and joint.
+    angles = np.linspace(0.0, 5.0, 40)
+    track = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), angles)
+    q = np.stack([track, quat.conj(track)], axis=1)
+    signs = rng.choice([-1.0, 1.0], size=q.shape[:2])
+    signs[0] = 1.0
+    flipped = q * signs[..., None]
+    out = quat.continuous(flipped)
+    assert np.all(np.sum(out[1:] * out[:-1], axis=-1) > 0)  # no sign jump between consecutive frames
+    np.testing.assert_allclose(out, q, atol=1e-12)  # the first frame's sign kept, the rest follow it
+    np.testing.assert_array_equal(quat.continuity_signs(flipped), signs)
+    # Same rotations: every frame is +-1 times its input.
+    np.testing.assert_allclose(np.abs(np.sum(out * flipped, axis=-1)), 1.0, atol=1e-12)
+
+
+def test_continuous_on_short_tracks():
+    one = random_quats(1)[None]  # (1, 1, 4)
+    np.testing.assert_array_equal(quat.continuous(one), one)
+    assert quat.continuous(np.zeros((0, 3, 4))).shape == (0, 3, 4)
+    assert quat.continuity_signs(np.zeros((0, 3, 4))).shape == (0, 3)

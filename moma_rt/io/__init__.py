@@ -108,7 +108,7 @@ def save_motion(motion: Motion, path: str | Path, character: Character | None = 
     elif ext == ".glb":
         if character is None:
             raise UnsupportedFormatError("writing a GLB needs the character the motion animates", path=path)
-        from .gltf import write_glb
+        from .gltf_write import write_glb
         write_glb(character, motion, path, **options)
     else:
         hint = " (moma-rt reads FBX but writes GLB: Unreal, Unity and Blender import it)" if ext == ".fbx" else ""

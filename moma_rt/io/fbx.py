@@ -61,8 +61,8 @@ from .. import limits
 from ..motion import Motion
 from .meshes import merge_skinned_parts
 from ..skeleton import Skeleton
-from .gltf import continuous_quaternions, local_from_world, skeleton_scale
-from .gltf_doc import rigid, trs_matrix
+from .gltf_rig import local_from_world, skeleton_scale
+from .transforms import rigid, trs_matrix
 
 __all__ = ["read_fbx_motion", "read_fbx_character", "list_fbx_clips", "INSTALL_HINT"]
 
@@ -317,7 +317,7 @@ def read_fbx_motion(path: str | Path, clip: str | int | None = None, fps: float 
         rig = _build_rig(d)
         rot, trans = _sample(d["trs"], rig)
         skeleton = rig.skeleton
-        rot = continuous_quaternions(rot)
+        rot = quat.continuous(rot)
         deviation = np.abs(trans[:, 1:] - skeleton.rest_offsets[1:]).max(initial=0.0)
         translations = trans if deviation > TRANSLATION_TOLERANCE * skeleton_scale(skeleton) else None
         limits.check_clip(rot.shape[0], skeleton.num_joints, path, fps=d["rate"])

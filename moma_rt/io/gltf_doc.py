@@ -15,7 +15,6 @@ import json
 import os
 import re
 import stat
-import struct
 from functools import cached_property
 from pathlib import Path
 from urllib.parse import unquote
@@ -24,10 +23,8 @@ import numpy as np
 
 from .. import limits, quat
 from ..errors import InvalidDataError, LimitError, MomaError, ParseError, UnsupportedFormatError
-
-GLB_MAGIC = b"glTF"
-CHUNK_JSON = 0x4E4F534A
-CHUNK_BIN = 0x004E4942
+from .glb import GLB_MAGIC, split_glb
+from .transforms import decompose, trs_matrix
 
 # componentType -> little-endian numpy dtype.
 COMPONENT_DTYPES = {5120: np.dtype("<i1"), 5121: np.dtype("<u1"), 5122: np.dtype("<i2"),
@@ -461,7 +458,7 @@ def _load(path: Path) -> tuple[dict, bytes | None]:
         raise MomaError(f"cannot read file: {e.strerror or e}", path=path) from None
     blob = None
     if data[:4] == GLB_MAGIC:
-        text, blob = _split_glb(data, path)
+        text, blob = split_glb(data, path)
     else:
         if path.suffix.lower() == ".glb":
             raise ParseError("not a GLB file (bad magic bytes)", path=path)
@@ -479,108 +476,3 @@ def _load(path: Path) -> tuple[dict, bytes | None]:
     if not isinstance(raw, dict):
         raise ParseError("the glTF JSON must be an object", path=path)
     return raw, blob
-
-
-def _split_glb(data: bytes, path: Path) -> tuple[str, bytes | None]:
-    """The JSON text and BIN chunk of a GLB container, with the container checked."""
-    if len(data) < 20:
-        raise ParseError(f"truncated GLB: {len(data)} bytes", path=path)
-    version, length = struct.unpack_from("<II", data, 4)
-    if version != 2:
-        raise UnsupportedFormatError(f"GLB version {version} is not supported (need 2)", path=path)
-    if length > len(data):
-        raise ParseError(f"truncated GLB: header says {length} bytes, file has {len(data)}", path=path)
-    pos, text, blob = 12, None, None
-    while pos + 8 <= length:
-        chunk_len, chunk_type = struct.unpack_from("<II", data, pos)
-        pos += 8
-        if pos + chunk_len > length:
-            raise ParseError(f"truncated GLB: chunk at byte {pos - 8} needs {chunk_len} bytes", path=path)
-        chunk = data[pos:pos + chunk_len]
-        if text is None:
-            if chunk_type != CHUNK_JSON:
-                raise ParseError("GLB does not start with a JSON chunk", path=path)
-            try:
-                text = chunk.decode("utf-8")
-            except UnicodeDecodeError as e:
-                raise ParseError(f"GLB JSON chunk is not UTF-8 (byte {e.start})", path=path) from None
-        elif chunk_type == CHUNK_BIN and blob is None:
-            blob = chunk
-        pos += chunk_len
-    if text is None:
-        raise ParseError("GLB has no JSON chunk", path=path)
-    return text, blob
-
-
-# -- transforms ----------------------------------------------------------------------------------------
-
-def trs_matrix(t: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Local matrices ``T * R * S``. (..., 3), (..., 4) wxyz, (..., 3) -> (..., 4, 4)"""
-    shape = np.broadcast_shapes(t.shape[:-1], r.shape[:-1], s.shape[:-1])
-    m = np.zeros(shape + (4, 4))
-    m[..., :3, :3] = quat.to_matrix(r) * s[..., None, :]
-    m[..., :3, 3] = t
-    m[..., 3, 3] = 1.0
-    return m
-
-
-def polar_rotation(m: np.ndarray) -> np.ndarray:
-    """Nearest proper rotation to each 3x3: the rotation of its polar decomposition. (..., 3, 3) -> (..., 3, 3)
-
-    For the usual ``R @ diag(s)`` with positive scales the polar rotation is the matrix with normalised
-    columns, which is cheap; only sheared or mirrored matrices take the SVD. A mirroring matrix gets the
-    rotation of its mirror image through the axis of least stretch, so the result is always proper.
-    """
-    m = np.asarray(m, dtype=np.float64)
-    c = np.moveaxis(m, -1, 0)  # the three columns, each (..., 3)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        c = c / np.linalg.norm(c, axis=-1, keepdims=True)
-    dots = [np.sum(c[i] * c[k], axis=-1) for i, k in ((0, 1), (0, 2), (1, 2))]
-    det = np.sum(c[0] * np.cross(c[1], c[2]), axis=-1)
-    with np.errstate(invalid="ignore"):
-        fine = (np.abs(dots[0]) < 1e-10) & (np.abs(dots[1]) < 1e-10) & (np.abs(dots[2]) < 1e-10) & (det > 0)
-    out = np.moveaxis(c, 0, -1)
-    if np.all(fine):
-        return out
-    out = np.where(fine[..., None, None], out, 0.0)
-    out[~fine] = _svd_polar(m[~fine])
-    return out
-
-
-def _svd_polar(m: np.ndarray) -> np.ndarray:
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    d = np.where(d == 0, 1.0, d)
-    u = u.copy()
-    u[..., :, 2] *= d[..., None]
-    return u @ vt
-
-
-def rigid(m: np.ndarray) -> np.ndarray:
-    """The rigid part of 4x4 transforms: polar rotation and the same translation. (..., 4, 4)"""
-    out = np.zeros(m.shape)
-    out[..., :3, :3] = polar_rotation(m[..., :3, :3])
-    out[..., :3, 3] = m[..., :3, 3]
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def rigid_inverse(g: np.ndarray) -> np.ndarray:
-    """Inverse of rigid 4x4 transforms. (..., 4, 4)"""
-    out = np.zeros(g.shape)
-    rt = np.swapaxes(g[..., :3, :3], -1, -2)
-    out[..., :3, :3] = rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, g[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def decompose(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Translation (..., 3), rotation wxyz (..., 4) and scale (..., 3) of 4x4 matrices ``T R S``.
-
-    The rotation is the polar one; the scale is the diagonal of ``R^T M`` (exact without shear).
-    """
-    r = polar_rotation(m[..., :3, :3])
-    stretch = np.swapaxes(r, -1, -2) @ m[..., :3, :3]
-    scale = np.diagonal(stretch, axis1=-2, axis2=-1).copy()
-    return m[..., :3, 3].copy(), quat.from_matrix(r), scale

@@ -16,8 +16,6 @@ through :func:`~moma_rt.io.atomic.atomic_path`.
 
 from __future__ import annotations
 
-import json
-import struct
 import warnings
 from pathlib import Path
 
@@ -28,9 +26,10 @@ from ..character import Character
 from ..errors import InvalidDataError, MomaError, ParseError
 from ..motion import Motion
 from .atomic import atomic_path
-from .gltf import clip_names, continuous_quaternions, load_rig, reading
-from .gltf_doc import (ACCESSOR_SHAPES, CHUNK_BIN, CHUNK_JSON, COMPONENT_DTYPES, GLB_MAGIC, GltfDoc, data_uri_mime,
-                       decode_data_uri, decompose, get, rigid_inverse)
+from .glb import pack_glb
+from .gltf_rig import clip_names, load_rig, reading
+from .gltf_doc import ACCESSOR_SHAPES, COMPONENT_DTYPES, GltfDoc, data_uri_mime, decode_data_uri, get
+from .transforms import decompose, rigid_inverse
 
 FLOAT, UINT8, UINT16, UINT32 = 5126, 5121, 5123, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -73,18 +72,6 @@ def write_glb(character: Character, motion: Motion, path: str | Path, clip_name:
         raise InvalidDataError(f"cannot write non-finite values ({e})", path=path) from None
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
-
-
-def pack_glb(doc: dict, blob: bytes) -> bytes:
-    """A GLB container: the JSON chunk (space padded) and, when there is data, the BIN chunk (zero padded)."""
-    text = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
-    text += b" " * (-len(text) % 4)
-    blob = bytes(blob) + b"\0" * (-len(blob) % 4)
-    total = 12 + 8 + len(text) + (8 + len(blob) if blob else 0)
-    out = [struct.pack("<4sII", GLB_MAGIC, 2, total), struct.pack("<II", len(text), CHUNK_JSON), text]
-    if blob:
-        out += [struct.pack("<II", len(blob), CHUNK_BIN), blob]
-    return b"".join(out)
 
 
 class _Blob:
@@ -139,7 +126,7 @@ def _animation(blob: _Blob, name: str, fps: float, nodes: list[int], translation
     """A LINEAR animation driving ``nodes``: translations (T, J, 3), rotations wxyz (T, J, 4), scales."""
     t = translations.shape[0]
     times = blob.accessor(np.arange(t) / fps, FLOAT, "SCALAR", bounds=True)
-    rot = quat.to_xyzw(continuous_quaternions(quat.normalize(rotations)))  # LINEAR keys slerp
+    rot = quat.to_xyzw(quat.continuous(quat.normalize(rotations)))  # LINEAR keys slerp
     samplers, channels = [], []
     for j, node in enumerate(nodes):
         tracks = [("translation", translations[:, j], "VEC3"), ("rotation", rot[:, j], "VEC4")]

@@ -117,7 +117,6 @@ def smooth_over_time(rotations: np.ndarray, sigma: float) -> np.ndarray:
     from scipy.ndimage import gaussian_filter1d
 
     q = quat.normalize(rotations)
-    flip = np.sum(q[1:] * q[:-1], axis=-1) < 0
-    sign = np.cumprod(np.concatenate([np.ones((1,) + flip.shape[1:]), np.where(flip, -1.0, 1.0)]), axis=0)
+    sign = quat.continuity_signs(q)
     out = quat.normalize(gaussian_filter1d(q * sign[..., None], sigma, axis=0, mode="nearest", truncate=4.0))
     return out * sign[..., None]
