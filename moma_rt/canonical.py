@@ -30,7 +30,7 @@ import numpy as np
 from . import quat
 from .errors import MappingError
 from .motion import Motion
-from .skeleton import Skeleton
+from .skeleton import Skeleton, nearest_ancestor
 from .slots import SlotMapping, map_skeleton
 
 # Key limbs checked to decide whether a rest pose is a real standing pose, with their allowed angle to the
@@ -148,14 +148,9 @@ class CanonicalRig:
         sj = self.mapping.slot_joints
         p = self.canonical_positions
         out = np.zeros((self.slots.num_slots, 3))
-        for s in range(self.slots.num_slots):
-            if sj[s] < 0:
-                continue
-            ps = int(self.slots.parents[s])
-            while ps >= 0 and sj[ps] < 0:
-                ps = int(self.slots.parents[ps])
-            if ps >= 0:
-                out[s] = p[sj[s]] - p[sj[ps]]
+        ps = nearest_ancestor(self.slots.parents, sj >= 0, include_self=False)
+        has = (sj >= 0) & (ps >= 0)
+        out[has] = p[sj[has]] - p[sj[ps[has]]]
         return out
 
     def static_token(self) -> np.ndarray:
@@ -176,13 +171,12 @@ class CanonicalRig:
         wr = motion.fk()[0] if world is None else world[0]
         sj = self.mapping.slot_joints
         out = np.empty((wr.shape[0], self.slots.num_slots, 4))
-        for s in range(self.slots.num_slots):
-            j = sj[s]
-            if j >= 0:
-                out[:, s] = quat.mul(wr[:, j], quat.conj(self.canonical_rest[j]))
-            else:
-                ps = self.slots.parents[s]
-                out[:, s] = out[:, ps] if ps >= 0 else quat.identity((wr.shape[0],))
+        out[:] = quat.identity()
+        has = sj >= 0
+        out[:, has] = quat.mul(wr[:, sj[has]], quat.conj(self.canonical_rest[sj[has]]))
+        src = nearest_ancestor(self.slots.parents, has)  # an absent slot: its nearest present ancestor's
+        held = ~has & (src >= 0)
+        out[:, held] = out[:, src[held]]
         return out
 
     def hips_positions(self, motion: Motion, world: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
@@ -238,13 +232,12 @@ class CanonicalRig:
         """(joint, anchor joint, anchor slot) for joints whose slot parent's joint is not a rig ancestor."""
         sk, sj, slots = self.skeleton, self.mapping.slot_joints, self.slots
         out = []
+        present_above = nearest_ancestor(slots.parents, sj >= 0, include_self=False)
         for j in range(sk.num_joints):
             s = self.mapping.joint_slots[j]
             if s < 0:
                 continue
-            ps = int(slots.parents[s])
-            while ps >= 0 and sj[ps] < 0:
-                ps = int(slots.parents[ps])
+            ps = int(present_above[s])
             if ps < 0:
                 continue
             k = int(sj[ps])
@@ -429,7 +422,7 @@ class _Builder:
         return quat.rotate(self.w0[j], mean)
 
     def build(self, world) -> np.ndarray:
-        sk, slots = self.sk, self.slots
+        sk = self.sk
         c = np.empty((sk.num_joints, 4))
         k_of = {}
         for j in range(sk.num_joints):

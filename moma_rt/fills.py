@@ -19,23 +19,11 @@ residual rotation on top of it, so an untrained network returns the fill itself.
 
 from __future__ import annotations
 
-import re
 
 import numpy as np
 
 from . import quat
 from .slots import SlotSet
-
-_DIGITS = re.compile(r"\d+$")
-
-
-def slot_chain(name: str) -> str:
-    """The chain a slot lies on: its name without side and link number (``index2_l`` -> ``index``,
-    ``spine1`` -> ``spine``, ``toe_end_l`` -> ``toe_end``)."""
-    if name.endswith(("_l", "_r")):
-        name = name[:-2]
-    return _DIGITS.sub("", name)
-
 
 def same_chain_as_parent(slots: SlotSet) -> np.ndarray:
     """Per slot, whether its parent slot lies on the same chain and has a parent of its own (so it has a
@@ -44,7 +32,7 @@ def same_chain_as_parent(slots: SlotSet) -> np.ndarray:
     for s in range(slots.num_slots):
         p = int(slots.parents[s])
         if p >= 0 and slots.parents[p] >= 0:
-            out[s] = slot_chain(slots.names[s]) == slot_chain(slots.names[p])
+            out[s] = slots.chains[s] == slots.chains[p]
     return out
 
 

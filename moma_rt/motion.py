@@ -164,12 +164,9 @@ def remove_joints(motion: Motion, names: list[str] | tuple[str, ...]) -> Motion:
         raise InvalidDataError("cannot remove the root joint")
     keep = [j for j, n in enumerate(sk.names) if n not in drop]
     new_index = {j: i for i, j in enumerate(keep)}
-    parents = []
-    for j in keep:
-        p = int(sk.parents[j])
-        while p >= 0 and p not in new_index:
-            p = int(sk.parents[p])
-        parents.append(-1 if p < 0 else new_index[p])
+    kept = np.zeros(sk.num_joints, dtype=bool)
+    kept[keep] = True
+    parents = [-1 if p < 0 else new_index[int(p)] for p in sk.nearest_ancestor(kept, include_self=False)[keep]]
     rest_rot, rest_pos = sk.rest_pose
     offsets = np.empty((len(keep), 3))
     rest_local = np.empty((len(keep), 4))

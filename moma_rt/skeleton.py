@@ -7,6 +7,7 @@ root; its "local" transform is already in world coordinates (readers bake any no
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -19,6 +20,7 @@ from .errors import InvalidDataError
 # Hierarchies with more levels than this take the lean level loop (:meth:`Skeleton._fk_deep`); every real
 # rig is far shallower and keeps the general one.
 DEEP_LEVELS = 64
+_FOOT = re.compile(r"toe|foot|ankle", re.IGNORECASE)
 
 
 def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -54,6 +56,29 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a)
     a.setflags(write=False)
     return a
+
+
+def nearest_ancestor(parents: np.ndarray, mask: np.ndarray, include_self: bool = True) -> np.ndarray:
+    """Per node of a tree given by ``parents`` (-1 for a root, any order), the nearest node at or above it
+    (itself first; with ``include_self=False`` strictly above it) where ``mask`` holds; -1 where none does.
+    (N,) int, (N,) bool -> (N,) int
+
+    Pointer doubling: ``step`` sends a node to itself when it qualifies, else to its parent; squaring it
+    reaches every node's answer in log2(depth) vectorised steps (a 10,000-deep chain takes 14).
+    Works for any tree with a parents array, the skeleton's joints and the super-skeleton's slots alike.
+    """
+    parents = np.asarray(parents, dtype=np.int64).reshape(-1)
+    mask = np.asarray(mask, dtype=bool).reshape(-1)
+    n = parents.shape[0]
+    # The last entry is a sentinel for "none": index -1 lands on it and it maps to itself.
+    step = np.append(np.where(mask, np.arange(n), parents), -1)
+    while True:
+        nxt = step[step]
+        if np.array_equal(nxt, step):
+            break
+        step = nxt
+    # Strictly above: the parent's answer (the sentinel for a root).
+    return step[:n].copy() if include_self else step[parents]
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,6 +176,54 @@ class Skeleton:
             m[self.parents[j]] |= m[j]
         return _frozen(m)
 
+    def nearest_ancestor(self, mask: np.ndarray, include_self: bool = True) -> np.ndarray:
+        """Per joint, the nearest joint at or above it (itself first; with ``include_self=False`` strictly
+        above it) where ``mask`` holds; -1 where none does. (J,) bool -> (J,) int
+
+        The one "walk up to the first joint that ..." of the package: the part of an unmapped finger tip (its
+        nearest mapped ancestor), the nearest variable joint of the optimizer, the new parent after joints
+        are removed. See :func:`nearest_ancestor`.
+        """
+        mask = np.asarray(mask, dtype=bool).reshape(-1)
+        if mask.shape != (self.num_joints,):
+            raise InvalidDataError(f"a joint mask needs {self.num_joints} entries, got {mask.shape[0]}")
+        return nearest_ancestor(self.parents, mask, include_self)
+
+    def inherit(self, values: np.ndarray, defined: np.ndarray, default=None) -> np.ndarray:
+        """Propagate from the parent: each joint's own value where ``defined``, else the value of its nearest
+        defined ancestor; ``default`` where no joint at or above it is defined. (J, ...), (J,) bool -> (J, ...)
+        """
+        values = np.asarray(values)
+        src = self.nearest_ancestor(defined)
+        out = values[np.maximum(src, 0)].copy()
+        missing = src < 0
+        if np.any(missing):
+            if default is None:
+                raise InvalidDataError(f"joints {self.names[int(np.flatnonzero(missing)[0])]!r} and others have "
+                                       f"no defined value at or above them and no default was given")
+            out[missing] = default
+        return out
+
+    def foot_joints(self) -> np.ndarray:
+        """The feet by name: joints named toe (not a toe end), else those named foot or ankle. (k,) int
+
+        What the foot-skate metric and the optimizer's foot contacts use; a rig of other names has none.
+        """
+        names = [n.lower() for n in self.names]
+        toes = [j for j, n in enumerate(names) if "toe" in n and "end" not in n]
+        if toes:
+            return np.asarray(toes, dtype=np.int64)
+        return np.asarray([j for j, n in enumerate(names) if _FOOT.search(n)], dtype=np.int64)
+
+    def ancestors(self, joint: int) -> list[int]:
+        """The joints above ``joint``, nearest first, ending with the root (empty for the root)."""
+        out = []
+        j = int(self.parents[joint])
+        while j >= 0:
+            out.append(j)
+            j = int(self.parents[j])
+        return out
+
     @cached_property
     def _levels(self) -> tuple[np.ndarray, ...]:
         d = self.depth
@@ -232,12 +305,9 @@ class Skeleton:
         """Sum of rest bone lengths from joint ``start`` down to its descendant ``end``."""
         if not self.ancestor_matrix[start, end]:
             raise ValueError(f"{self.names[end]!r} is not below {self.names[start]!r}")
-        total = 0.0
-        j = end
-        while j != start:
-            total += float(np.linalg.norm(self.rest_offsets[j]))
-            j = int(self.parents[j])
-        return total
+        path = [end] + self.ancestors(end)
+        below = path[:path.index(start)]  # from ``end`` up to the joint under ``start``
+        return float(np.sum(np.linalg.norm(self.rest_offsets[below], axis=-1))) if below else 0.0
 
     def with_rest(self, rest_offsets: np.ndarray | None = None,
                   rest_rotations: np.ndarray | None = None) -> "Skeleton":

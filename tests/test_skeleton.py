@@ -88,3 +88,67 @@ def test_resample_keeps_endpoints_and_interpolates():
     back = r.resample(30.0)
     np.testing.assert_allclose(back.root_positions, m.root_positions, atol=1e-12)
     assert m.resample(24.0).num_frames == 25
+
+
+# -- tree walks ----------------------------------------------------------------------------------------
+
+def _walk(parents, mask, j, include_self=True):
+    """The nearest masked node at or above j, by the plain loop the helpers replace."""
+    j = j if include_self else parents[j]
+    while j >= 0 and not mask[j]:
+        j = parents[j]
+    return j
+
+
+def test_nearest_ancestor_matches_the_plain_walk_on_random_trees():
+    from moma_rt.skeleton import nearest_ancestor
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 5, 40, 300):
+        parents = np.array([-1] + [int(rng.integers(0, j)) for j in range(1, n)])
+        for density in (0.0, 0.2, 0.7, 1.0):
+            mask = rng.random(n) < density
+            for include_self in (True, False):
+                expect = [_walk(parents, mask, j, include_self) for j in range(n)]
+                assert nearest_ancestor(parents, mask, include_self).tolist() == expect
+    # A forest in any order (the slot tree has one root, but the function does not need it).
+    parents = np.array([2, -1, -1, 1, 3])
+    mask = np.array([False, True, False, False, False])
+    assert nearest_ancestor(parents, mask).tolist() == [-1, 1, -1, 1, 1]
+
+
+def test_skeleton_walks_on_a_small_rig():
+    sk = chain()  # root -> a -> b, root -> c
+    assert sk.nearest_ancestor([False, True, False, False]).tolist() == [-1, 1, 1, -1]
+    assert sk.nearest_ancestor([True, True, False, False], include_self=False).tolist() == [-1, 0, 1, 0]
+    groups = sk.inherit(np.array([7, -1, 3, -1]), np.array([True, False, True, False]))
+    assert groups.tolist() == [7, 7, 3, 7]
+    assert sk.inherit(np.array([0, 5, 0, 0]), [False, True, False, False], default=-9).tolist() == [-9, 5, 5, -9]
+    with pytest.raises(InvalidDataError, match="no default"):
+        sk.inherit(np.zeros(4), [False, True, False, False])
+    with pytest.raises(InvalidDataError, match="4 entries"):
+        sk.nearest_ancestor([True, False])
+    assert sk.ancestors(2) == [1, 0] and sk.ancestors(0) == [] and sk.ancestors(3) == [0]
+    vectors = sk.inherit(np.eye(4)[:, :3], [True, False, True, False])  # rows propagate whole
+    np.testing.assert_array_equal(vectors, [[1, 0, 0], [1, 0, 0], [0, 0, 1], [1, 0, 0]])
+
+
+def test_nearest_ancestor_on_a_10000_deep_chain():
+    n = 10_000
+    sk = Skeleton(tuple(f"j{i}" for i in range(n)), np.arange(n) - 1, np.tile([0.0, 1.0, 0.0], (n, 1)))
+    mask = np.zeros(n, dtype=bool)
+    mask[[0, 5000]] = True
+    found = sk.nearest_ancestor(mask)
+    assert found[4999] == 0 and found[5000] == 5000 and found[-1] == 5000
+    assert sk.nearest_ancestor(mask, include_self=False)[5000] == 0
+    assert len(sk.ancestors(n - 1)) == n - 1
+    assert sk.chain_length(0, n - 1) == pytest.approx(n - 1)
+
+
+def test_foot_joints_by_name():
+    names = ("Hips", "LeftUpLeg", "LeftFoot", "LeftToeBase", "LeftToe_End", "RightFoot", "RightToeBase")
+    sk = Skeleton(names, [-1, 0, 1, 2, 3, 0, 5], np.ones((7, 3)))
+    assert sk.foot_joints().tolist() == [3, 6]  # toes win; a toe end is no foot
+    no_toes = Skeleton(("hips", "l_ankle", "r_foot"), [-1, 0, 0], np.ones((3, 3)))
+    assert no_toes.foot_joints().tolist() == [1, 2]
+    assert chain().foot_joints().size == 0

@@ -32,11 +32,12 @@ from ..canonical import CanonicalRig, canonical_rig
 from ..character import Character
 from ..errors import MomaError
 from ..motion import Motion, remove_joints
+from ..skeleton import nearest_ancestor
 from ..slots import SlotMapping, default_slots
 from ..runtime import metrics
 from ..runtime.retargeter import Retargeter, build_collision_model, variable_joints
 from ..runtime.session import ModelSession
-from .selection import CLASSES, CharacterRef, ClipRef, chain_of, classify_pair, pair_difference
+from .selection import CLASSES, CharacterRef, ClipRef, classify_pair, pair_difference
 
 MASK_COUNTS = (5, 8, 10, 15)
 ROWS = ("Copy", "MoMa (no opt)", "Copy + face opt", "MoMa + face opt", "MoMa + vertex opt")
@@ -53,7 +54,7 @@ def _p1_distal(slots, s: int) -> bool:
     """spine1, finger links 2 and 3, toes and head end (the first finger link stays)"""
     name = slots.names[s]
     if _finger_slot(slots, s):
-        return chain_of(slots, s) + "1" not in name
+        return slots.chains[s] + "1" not in name
     return name in ("spine1", "toe_l", "toe_r", "toe_end_l", "toe_end_r", "head_end")
 
 
@@ -177,14 +178,15 @@ def nearest_parent_fill(slot_rotations: np.ndarray, present: np.ndarray, slots) 
     out = np.array(slot_rotations, dtype=np.float64, copy=True)
     parents = slots.parents
     ident = quat.identity((out.shape[0],))
+    chains = np.array(slots.chains)
+    # Per chain, each slot's nearest present ancestor on that chain (strictly above it).
+    present = np.asarray(present, dtype=bool)
+    above = {c: nearest_ancestor(parents, present & (chains == c), include_self=False) for c in set(slots.chains)}
     for s in range(slots.num_slots):
         p = int(parents[s])
         if present[s] or p < 0:
             continue
-        chain = chain_of(slots, s)
-        a = p
-        while a >= 0 and not (present[a] and chain_of(slots, a) == chain):
-            a = int(parents[a])
+        a = int(above[slots.chains[s]][s])
         if a >= 0 and parents[a] >= 0:
             local = quat.mul(quat.conj(out[:, parents[a]]), out[:, a])
         else:
@@ -279,13 +281,9 @@ def p1_removed_joints(rig: CanonicalRig, drop_slot) -> list[int]:
     """Joints the poorer source loses: those filling a dropped slot, and unmapped joints hanging from one."""
     sk = rig.skeleton
     slots = rig.slots
-    gone = np.zeros(sk.num_joints, dtype=bool)
-    for j in range(sk.num_joints):
-        s = rig.mapping.joint_slots[j]
-        if s >= 0:
-            gone[j] = bool(drop_slot(slots, int(s)))
-        elif sk.parents[j] >= 0:
-            gone[j] = gone[sk.parents[j]]
+    mapped = rig.mapping.joint_slots >= 0
+    own = np.array([bool(drop_slot(slots, int(s))) if s >= 0 else False for s in rig.mapping.joint_slots])
+    gone = sk.inherit(own, mapped, default=False)
     return [int(j) for j in np.flatnonzero(gone)]
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import fnmatch
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -203,18 +202,6 @@ def resolve_characters(patterns, data: Path) -> list[CharacterRef]:
 # --------------------------------------------------------------------------------------------------------
 # Pair classes from slot sets
 
-_DIGITS = re.compile(r"\d+$")
-
-
-def chain_of(slots: SlotSet, s: int) -> str:
-    """The chain a slot lies on: its name without side and link number (``index2_l`` -> ``index``,
-    ``spine1`` -> ``spine``, ``toe_end_l`` -> ``toe_end``)."""
-    name = slots.names[s]
-    if name.endswith(("_l", "_r")):
-        name = name[:-2]
-    return _DIGITS.sub("", name)
-
-
 def limb_of(slots: SlotSet, s: int) -> str | None:
     """The limb a slot belongs to, or None for the hips (the root) and face/end leaves.
 
@@ -225,7 +212,7 @@ def limb_of(slots: SlotSet, s: int) -> str | None:
     if kind in ("face", "end") or name == "hips":
         return None
     if kind == "finger":
-        return f"{chain_of(slots, s)}{name[-2:]}"
+        return f"{slots.chains[s]}{name[-2:]}"
     if group.startswith("hand_"):
         return "arm_" + group[-1]
     if group == "torso":

@@ -7,8 +7,9 @@ five three-joint fingers per hand, toes, a four-joint tail; quadruped legs use t
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -16,6 +17,15 @@ from ..errors import MappingError
 from ..paths import PACKAGE_DIR
 
 SLOTS_FILE = PACKAGE_DIR / "data" / "slots_v1.json"
+_LINK_NUMBER = re.compile(r"\d+$")
+
+
+def slot_chain(name: str) -> str:
+    """The chain a slot lies on: its name without side and link number (``index2_l`` -> ``index``,
+    ``spine1`` -> ``spine``, ``toe_end_l`` -> ``toe_end``)."""
+    if name.endswith(("_l", "_r")):
+        name = name[:-2]
+    return _LINK_NUMBER.sub("", name)
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,6 +62,11 @@ class SlotSet:
             return self.names.index(name)
         except ValueError:
             raise KeyError(f"no slot named {name!r}") from None
+
+    @cached_property
+    def chains(self) -> tuple[str, ...]:
+        """The chain of each slot (:func:`slot_chain`). (S,)"""
+        return tuple(slot_chain(n) for n in self.names)
 
     @property
     def offsets(self) -> np.ndarray:

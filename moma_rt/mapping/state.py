@@ -64,11 +64,7 @@ class MapperState:
         return True
 
     def ancestors(self, j: int) -> list[int]:
-        out = []
-        while j > 0:
-            j = int(self.sk.parents[j])
-            out.append(j)
-        return out
+        return self.sk.ancestors(j)
 
     def is_ancestor(self, a: int, j: int) -> bool:
         return bool(self.sk.ancestor_matrix[a, j])
@@ -78,12 +74,8 @@ class MapperState:
 
     def path(self, top: int, bottom: int) -> list[int]:
         """Joints strictly between ``top`` and ``bottom`` (top is an ancestor), top to bottom."""
-        out = []
-        j = int(self.sk.parents[bottom])
-        while j != top and j > 0:
-            out.append(j)
-            j = int(self.sk.parents[j])
-        return out[::-1]
+        up = self.sk.ancestors(bottom)
+        return (up[:up.index(top)] if top in up else [j for j in up if j > 0])[::-1]
 
     def lca(self, joints: list[int]) -> int:
         common = None

@@ -58,15 +58,8 @@ def joint_groups(rig: CanonicalRig) -> np.ndarray:
     sk = rig.skeleton
     names = sorted(set(rig.slots.groups))
     gid = {g: i for i, g in enumerate(names)}
-    out = np.full(sk.num_joints, -1, dtype=np.int64)
-    for j in range(sk.num_joints):
-        s = rig.follow_slot[j]
-        if s >= 0:
-            out[j] = gid[rig.slots.groups[s]]
-        elif sk.parents[j] >= 0:
-            out[j] = out[sk.parents[j]]
-    out[out < 0] = gid["torso"]
-    return out
+    own = np.array([gid[rig.slots.groups[s]] if s >= 0 else -1 for s in rig.follow_slot], dtype=np.int64)
+    return sk.inherit(own, own >= 0, default=gid["torso"])
 
 
 def variable_joints(rig: CanonicalRig) -> np.ndarray:

@@ -93,12 +93,7 @@ class FramePose:
         slot[self.variable] = np.arange(nv)
         parents = skeleton.parents
         # anchor[k]: slot of the nearest variable ancestor-or-self of k, or nv ("fixed": identity, origin).
-        anchor = np.full(nj, nv, dtype=np.int64)
-        for k in range(nj):
-            if slot[k] >= 0:
-                anchor[k] = slot[k]
-            elif parents[k] >= 0:
-                anchor[k] = anchor[parents[k]]
+        anchor = skeleton.inherit(slot, slot >= 0, default=nv)
         self.anchor = anchor
         var_parent = np.array([anchor[parents[j]] if parents[j] >= 0 else nv for j in self.variable],
                               dtype=np.int64)

@@ -33,12 +33,7 @@ def separable_joint_pairs(skeleton: Skeleton, variable: np.ndarray | None) -> np
         return np.ones((nj, nj), dtype=bool)
     is_var = np.zeros(nj, dtype=bool)
     is_var[np.asarray(variable, dtype=np.int64)] = True
-    anchor = np.full(nj, -1, dtype=np.int64)
-    for k in range(nj):
-        if is_var[k]:
-            anchor[k] = k
-        elif skeleton.parents[k] >= 0:
-            anchor[k] = anchor[skeleton.parents[k]]
+    anchor = skeleton.nearest_ancestor(is_var)
     return anchor[:, None] != anchor[None, :]
 
 
@@ -49,12 +44,8 @@ def hand_groups(skeleton: Skeleton) -> np.ndarray:
     Finger-on-finger contact is then never penalised, which suits the default variables (fingers fixed:
     no increment could separate two fingers of one hand anyway).
     """
-    nj = skeleton.num_joints
-    groups = np.arange(nj, dtype=np.int64)
-    for j in range(1, nj):
-        if looks_like_finger(skeleton.names[j]):
-            groups[j] = groups[skeleton.parents[j]]
-    return normalise_groups(skeleton, groups)
+    own = np.array([j == 0 or not looks_like_finger(n) for j, n in enumerate(skeleton.names)])
+    return normalise_groups(skeleton, skeleton.nearest_ancestor(own))
 
 
 def face_joints(character: Character) -> np.ndarray:
@@ -67,7 +58,6 @@ def face_joints(character: Character) -> np.ndarray:
 
 def joint_distances(skeleton: Skeleton) -> np.ndarray:
     """Hop distance between joints in the skeleton tree. (J, J) int"""
-    nj = skeleton.num_joints
     anc = skeleton.ancestor_matrix  # anc[a, j]: a is j or an ancestor of j
     depth = skeleton.depth
     # Distance = depth(a) + depth(b) - 2 depth(lowest common ancestor); the LCA is the deepest common one.

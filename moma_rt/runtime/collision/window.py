@@ -176,13 +176,8 @@ class WindowSolver:
         variable = counter.variable
         skel = counter.motion.skeleton
         chain = np.zeros((planted.shape[1], variable.shape[0]), dtype=bool)
-        slot = {int(j): i for i, j in enumerate(variable)}
-        for foot in np.flatnonzero(planted.any(axis=0)).tolist():
-            j = foot
-            while j > 0:
-                if j in slot:
-                    chain[foot, slot[j]] = True
-                j = int(skel.parents[j])
+        feet = np.flatnonzero(planted.any(axis=0))
+        chain[feet] = skel.ancestor_matrix[variable][:, feet].T & (variable > 0)  # the foot up to the root
         self.frozen = (planted.astype(np.int64) @ chain.astype(np.int64)) > 0 if settings.freeze_planted_legs \
             else np.zeros((planted.shape[0], variable.shape[0]), dtype=bool)
         self.keys = np.asarray(keys, dtype=np.int64)
