@@ -13,8 +13,6 @@ Every length is divided by the character's height, so numbers compare across cha
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 
 from ..errors import InvalidDataError
@@ -117,17 +115,9 @@ def jitter(output, reference, fps: float | None = None) -> float:
     return mean_jerk(_positions(output), rate) / base
 
 
-_FOOT = re.compile(r"toe|foot|ankle", re.IGNORECASE)
-
-
 def foot_joints(skeleton) -> np.ndarray:
-    """Default feet: joints named toe, else foot/ankle, that are the lowest such joint of their chain. (k,)"""
-    names = [n.lower() for n in skeleton.names]
-    toes = [j for j, n in enumerate(names) if "toe" in n and "end" not in n]
-    if toes:
-        return np.asarray(toes, dtype=np.int64)
-    feet = [j for j, n in enumerate(names) if _FOOT.search(n)]
-    return np.asarray(feet, dtype=np.int64)
+    """Default feet (:meth:`Skeleton.foot_joints <moma_rt.skeleton.Skeleton.foot_joints>`). (k,)"""
+    return skeleton.foot_joints()
 
 
 def foot_skate(motion, height: float | None = None, feet=None, contact_height: float = 0.03,

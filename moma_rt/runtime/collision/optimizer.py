@@ -22,7 +22,6 @@ from scipy.interpolate import CubicSpline
 from ...character import Character
 from ...errors import InvalidDataError
 from ...motion import Motion
-from ..metrics import foot_joints
 from ._blas import single_thread_blas
 from .detect import CollisionModel
 from .parts import default_variable_joints
@@ -99,11 +98,11 @@ def make_objective(model: CollisionModel, variable: np.ndarray, settings: Optimi
 
 
 def planted_feet(motion: Motion, height: float, contact_height: float) -> np.ndarray:
-    """(T, J) bool: foot joints (``metrics.foot_joints``) within ``contact_height`` heights of their lowest
+    """(T, J) bool: foot joints (``Skeleton.foot_joints``) within ``contact_height`` heights of their lowest
     point in the clip (the definition ``metrics.foot_skate`` uses)."""
     pos = motion.fk()[1]
     out = np.zeros(pos.shape[:2], dtype=bool)
-    feet = foot_joints(motion.skeleton)
+    feet = motion.skeleton.foot_joints()
     if feet.size:
         up = pos[:, feet, 1] / height
         out[:, feet] = (up - up.min(axis=0, keepdims=True)) < contact_height
