@@ -179,7 +179,7 @@ def speed_table(results: dict) -> str:
         stages = ", ".join(f"{k} {v:.2f}" for k, v in e2e["stages"].items() if k != "total")
         rows.append([f"end to end, {e2e['source']} -> {e2e['target']}, {e2e['frames']} frames, face optimizer",
                      f"{e2e['seconds']:.2f} s per clip ({1e3 * e2e['seconds_per_frame']:.1f} ms per frame; {stages})"])
-    return (f"### Speed (P4)\n\n" + table(["What", "Measured"], rows)
+    return ("### Speed (P4)\n\n" + table(["What", "Measured"], rows)
             + f"\n\n_{p4['frames']} frames of {p4['clip']} (repeated), window {p4['window']}, {p4['windows']} "
               f"windows overlapping by half, {p4['batch_size']} windows a batch, {p4['threads']} threads; "
               f"load average {fmt(p4['load_average'][0], 3)}._\n")
