@@ -5,7 +5,8 @@ character's heading taken out: ``q' = yaw(t)^-1 * q``, where ``yaw(t)`` turns +Z
 direction in the ground plane. A clip walking north and one walking east then look the same to the model,
 which a small model trained on a CPU cannot afford to learn twice. The heading is put back afterwards.
 
-Windows of ``W`` frames overlap by ``W - hop``; results are cross-faded with slerp over the overlap.
+Windows of ``W`` frames overlap by ``W - hop``; :meth:`WindowPlan.weights` ramps each over its overlaps and
+:mod:`moma_rt.runtime.network` cross-fades the windows with them (sign-aligned, normalised).
 """
 
 from __future__ import annotations
@@ -103,12 +104,6 @@ class WindowPlan:
         """Frames in each window (shorter than ``window`` only for a clip shorter than one window)."""
         return min(self.window, self.num_frames)
 
-    def cut(self, values: np.ndarray, indices: slice | np.ndarray | None = None) -> np.ndarray:
-        """Stack windows of per-frame ``values`` (T, ...) -> (N, L, ...)."""
-        starts = self.starts if indices is None else self.starts[indices]
-        idx = starts[:, None] + np.arange(self.length)[None]
-        return values[idx]
-
     def weights(self) -> np.ndarray:
         """Per window and frame, a blend weight ramping up and down over the overlaps. (N, L)
 
@@ -125,24 +120,6 @@ class WindowPlan:
         w[0] = down
         w[-1] = up
         return w
-
-
-def blend_windows(plan: WindowPlan, window_rotations: np.ndarray) -> np.ndarray:
-    """Cross-fade overlapping window outputs into one sequence. (N, L, S, 4) -> (T, S, 4)
-
-    Each frame is the weighted, sign-aligned quaternion mean of the windows covering it, normalised:
-    for two windows that is their slerp to second order in the angle between them.
-    """
-    t, s = plan.num_frames, window_rotations.shape[2]
-    acc = np.zeros((t, s, 4))
-    weights = plan.weights()
-    for i, start in enumerate(plan.starts):
-        seg = window_rotations[i, : min(plan.length, t - start)].astype(np.float64)
-        sl = slice(start, start + seg.shape[0])
-        # Align signs with what is accumulated so far, so q and -q do not cancel.
-        sign = np.where(np.sum(acc[sl] * seg, axis=-1, keepdims=True) < 0, -1.0, 1.0)
-        acc[sl] += sign * seg * weights[i, : seg.shape[0], None, None]
-    return quat.normalize(acc)
 
 
 def mirror_slots(slots: SlotSet) -> np.ndarray:

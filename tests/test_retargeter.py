@@ -96,7 +96,7 @@ def test_real_pair(tiny, pair, method):
     # The hips trajectory is the source's (grounded), scaled by the ratio of leg lengths.
     scale = tgt_rig.leg_length / src_rig.leg_length
     assert result.report["leg_scale"] == pytest.approx(scale)
-    swr, swp = motion.fk()
+    _, swp = motion.fk()
     hs = swp[:, src_rig.mapping.joint_for("hips")] - [0.0, ground_offset(swp, src_rig.height), 0.0]
     ht = wp[:, tgt_rig.mapping.joint_for("hips")]
     # Then the mesh is stood on the floor: one constant vertical shift.

@@ -230,11 +230,9 @@ class PointSet:
         self.num_points = num_points
         e = point.shape[0]
         self.gather = sp.csr_matrix((weight, (point, np.arange(e))), shape=(num_points, e))
-        nv = pose.variable.shape[0]
         # torque_matrix[i, e] = 1 when entry e is anchored in the subtree of variable slot i.
         mask = pose.subtree[:, anchor]  # (n, E)
         self.torque_matrix = sp.csr_matrix(mask.astype(np.float64))
-        self._fixed = anchor == nv
 
     def positions(self, state: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Point positions (num_points, 3) and the unweighted entry points W_a z + P_a (E, 3)."""
