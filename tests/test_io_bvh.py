@@ -10,7 +10,8 @@ import pytest
 from moma_rt import InvalidDataError, MomaError, Motion, ParseError, Skeleton, UnsupportedFormatError, quat
 from moma_rt.frames import rotate_world
 from moma_rt.io import load_motion, save_motion
-from moma_rt.io.bvh import read_bvh, write_bvh
+from moma_rt.io.bvh import read_bvh
+from moma_rt.io.bvh_write import write_bvh
 from moma_rt.paths import data_dir, has_data
 
 from conftest import DATA_MISSING, real_path

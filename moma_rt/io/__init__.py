@@ -100,7 +100,7 @@ def save_motion(motion: Motion, path: str | Path, character: Character | None = 
     path = Path(path)
     ext = _suffix(path)
     if ext == ".bvh":
-        from .bvh import write_bvh
+        from .bvh_write import write_bvh
         write_bvh(motion, path, **options)
     elif ext == ".npz":
         from .npz import save_npz_motion

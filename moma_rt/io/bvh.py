@@ -1,4 +1,5 @@
-"""BVH (Biovision hierarchy) motion: read into a :class:`~moma_rt.motion.Motion`, write one back.
+"""BVH (Biovision hierarchy) motion: read into a :class:`~moma_rt.motion.Motion` (the HIERARCHY section in
+:mod:`moma_rt.io.bvh_hierarchy`; :func:`~moma_rt.io.bvh_write.write_bvh` writes one back).
 
 Reading follows the BVH semantics that real exporters rely on:
 
@@ -21,7 +22,6 @@ line of an error.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,14 +31,8 @@ from ..errors import InvalidDataError, MomaError, ParseError, UnsupportedFormatE
 from ..frames import AXIS_VECTORS, to_y_up
 from ..motion import Motion
 from ..skeleton import Skeleton
-from .atomic import atomic_path
+from .bvh_hierarchy import BvhJoint, last_line, parse_hierarchy
 
-# channel name (lower case) -> (is_rotation, axis index)
-_CHANNEL_KINDS = {
-    "xposition": (False, 0), "yposition": (False, 1), "zposition": (False, 2),
-    "xrotation": (True, 0), "yrotation": (True, 1), "zrotation": (True, 2),
-}
-_AXIS_LETTERS = "XYZ"
 
 # ASCII whitespace as bytes.split() understands it: the byte scan below must agree with the split.
 _WHITESPACE = np.zeros(256, dtype=bool)
@@ -53,23 +47,6 @@ _FRAME_TIME_RE = re.compile(r"^\s*frame\s*time\s*:?\s*(\S+)\s*$", re.IGNORECASE)
 # Relative tolerance (times the skeleton's size) below which an animated translation equals its OFFSET on
 # reading (then Motion.translations stays None and memory stays low).
 TRANSLATION_TOLERANCE = 1e-6
-# The writer's tolerance is far tighter: a joint whose translation differs from its OFFSET by more than
-# float noise gets position channels, so sub-threshold differences in a motion that keeps its translations
-# are not dropped (several of them along a chain would add up).
-WRITE_TRANSLATION_TOLERANCE = 1e-12
-# Indentation stops deepening here: a 10,000-deep chain would otherwise write 250 MB of tabs.
-MAX_INDENT = 32
-
-
-@dataclass
-class _Joint:
-    name: str
-    parent: int
-    line: int
-    offset: np.ndarray | None = None
-    # (is_rotation, axis) per channel, in file order
-    channels: list[tuple[bool, int]] = field(default_factory=list)
-    has_channels: bool = False
 
 
 # -- reading ------------------------------------------------------------------------------------------------
@@ -103,14 +80,14 @@ def read_bvh(path: str | Path, *, up_axis: str = "auto") -> Motion:
     raw = _read_bytes(path)
     text = _decode(raw, path)
     lines = text.split("\n")
-    joints, end_parents, end_offsets, motion_line = _parse_hierarchy(lines, path)
+    joints, end_parents, end_offsets, motion_line = parse_hierarchy(lines, path)
     frames, frame_time, data_line = _parse_motion_header(lines, motion_line, path)
     # What the header declares, bounded before anything is allocated (a Frame Time of 1e6 s would make
     # resampling to the network's rate allocate without end).
     limits.check_clip(frames, len(joints), path, fps=1.0 / frame_time)
     data_start = _line_byte_offset(raw, data_line)
     num_channels = sum(len(j.channels) for j in joints)
-    values = _parse_frames(raw[data_start:], data_line + 1, frames, num_channels, path, _last_line(lines))
+    values = _parse_frames(raw[data_start:], data_line + 1, frames, num_channels, path, last_line(lines))
     try:
         motion = _build_motion(joints, end_parents, end_offsets, values, frame_time, path.stem)
         return to_y_up(motion, axis)
@@ -154,14 +131,6 @@ def _decode(raw: bytes, path: Path) -> str:
         return raw.decode("latin-1")
 
 
-def _last_line(lines: list[str]) -> int:
-    """1-based number of the last line that holds anything (1 for an empty file)."""
-    for index in range(len(lines) - 1, -1, -1):
-        if lines[index].strip():
-            return index + 1
-    return 1
-
-
 def _line_byte_offset(raw: bytes, line_index: int) -> int:
     """Byte offset where 0-based line ``line_index`` starts (len(raw) when past the end)."""
     pos = 0
@@ -173,180 +142,6 @@ def _line_byte_offset(raw: bytes, line_index: int) -> int:
     return pos
 
 
-def _parse_float(token: str, what: str, path: Path, line: int) -> float:
-    try:
-        v = float(token)
-    except ValueError:
-        raise ParseError(f"{what}: {token!r} is not a number", path=path, line=line) from None
-    if not np.isfinite(v):
-        raise InvalidDataError(f"{what}: {token!r} is not finite", path=path, line=line)
-    return v
-
-
-def _tokenize_hierarchy(lines: list[str], path: Path) -> tuple[list[tuple], int]:
-    """Hierarchy tokens ``(kind, value, line)`` up to the MOTION line, and that line's 0-based index."""
-    tokens: list[tuple] = []
-    for index, text in enumerate(lines):
-        n = index + 1
-        parts = text.split()
-        i = 0
-        while i < len(parts):
-            word = parts[i]
-            key = word.upper()
-            if key == "MOTION":
-                if i != 0 or len(parts) != 1:
-                    raise ParseError("MOTION must stand on a line of its own", path=path, line=n)
-                return tokens, index
-            if key == "HIERARCHY":
-                tokens.append(("hierarchy", None, n))
-                i += 1
-            elif key in ("ROOT", "JOINT"):
-                rest = parts[i + 1:]
-                brace = rest.index("{") if "{" in rest else len(rest)
-                name = " ".join(rest[:brace])
-                if not name:
-                    raise ParseError(f"{word} without a name", path=path, line=n)
-                tokens.append((key.lower(), name, n))
-                i += 1 + brace
-            elif key == "END":
-                tokens.append(("end", None, n))
-                i += 2 if i + 1 < len(parts) and parts[i + 1].upper() == "SITE" else 1
-            elif word == "{":
-                tokens.append(("open", None, n))
-                i += 1
-            elif word == "}":
-                tokens.append(("close", None, n))
-                i += 1
-            elif key == "OFFSET":
-                vals = parts[i + 1:i + 4]
-                if len(vals) != 3:
-                    raise ParseError(f"OFFSET needs 3 numbers, found {len(vals)}", path=path, line=n)
-                offset = np.array([_parse_float(v, "OFFSET", path, n) for v in vals])
-                tokens.append(("offset", offset, n))
-                i += 4
-            elif key == "CHANNELS":
-                if i + 1 >= len(parts):
-                    raise ParseError("CHANNELS without a count", path=path, line=n)
-                try:
-                    count = int(parts[i + 1])
-                except ValueError:
-                    raise ParseError(f"CHANNELS count {parts[i + 1]!r} is not an integer",
-                                     path=path, line=n) from None
-                if not 0 <= count <= 6:
-                    raise ParseError(f"CHANNELS count must be 0 to 6, got {count}", path=path, line=n)
-                names = parts[i + 2:i + 2 + count]
-                if len(names) != count:
-                    raise ParseError(f"CHANNELS {count} lists {len(names)} channel names", path=path, line=n)
-                channels = []
-                for c in names:
-                    kind = _CHANNEL_KINDS.get(c.lower())
-                    if kind is None:
-                        raise ParseError(f"unknown channel {c!r} (expected X/Y/Z position or rotation)",
-                                         path=path, line=n)
-                    if kind in channels:
-                        raise ParseError(f"channel {c!r} given twice", path=path, line=n)
-                    channels.append(kind)
-                tokens.append(("channels", channels, n))
-                i += 2 + count
-            else:
-                raise ParseError(f"unexpected {word!r} in HIERARCHY", path=path, line=n)
-    raise ParseError("no MOTION section" if tokens else "no HIERARCHY found", path=path, line=_last_line(lines))
-
-
-def _parse_hierarchy(lines: list[str], path: Path):
-    """Joints, end sites and the 0-based index of the MOTION line, from the HIERARCHY section."""
-    tokens, motion_line = _tokenize_hierarchy(lines, path)
-    joints: list[_Joint] = []
-    end_parents: list[int] = []
-    end_offsets: list[np.ndarray] = []
-    # Stack of open blocks: ("joint", index) or ("end", [offset or None]).
-    stack: list[tuple[str, object]] = []
-    pending: tuple[str, object, int] | None = None  # a ROOT/JOINT/End Site waiting for its "{"
-    root_closed = False
-    seen_hierarchy = False
-
-    def fail(msg: str, line: int) -> None:
-        raise ParseError(msg, path=path, line=line)
-
-    for kind, value, line in tokens:
-        if pending is not None and kind != "open":
-            fail(f"expected '{{' after the {pending[0].upper()} on line {pending[2]}", line)
-        if kind == "hierarchy":
-            if seen_hierarchy or joints:
-                fail("HIERARCHY given twice", line)
-            seen_hierarchy = True
-        elif kind == "root":
-            if root_closed or stack:
-                if root_closed:
-                    raise UnsupportedFormatError("more than one ROOT: moma-rt reads one skeleton per file",
-                                                 path=path, line=line)
-                fail("ROOT inside another joint", line)
-            pending = ("root", value, line)
-        elif kind == "joint":
-            if not stack or stack[-1][0] != "joint":
-                fail("JOINT outside a ROOT or JOINT block", line)
-            pending = ("joint", value, line)
-        elif kind == "end":
-            if not stack or stack[-1][0] != "joint":
-                fail("End Site outside a joint", line)
-            pending = ("end", None, line)
-        elif kind == "open":
-            if pending is None:
-                fail("unexpected '{'", line)
-            what, name, _ = pending
-            pending = None
-            if what == "end":
-                stack.append(("end", [None, line]))
-            else:
-                parent = -1 if what == "root" else int(stack[-1][1])
-                joints.append(_Joint(name=name, parent=parent, line=line))
-                stack.append(("joint", len(joints) - 1))
-        elif kind == "close":
-            if not stack:
-                fail("unmatched '}'", line)
-            what, info = stack.pop()
-            if what == "end":
-                if info[0] is None:
-                    fail("End Site without an OFFSET", line)
-                end_parents.append(int(stack[-1][1]))
-                end_offsets.append(info[0])
-            else:
-                joint = joints[int(info)]
-                if joint.offset is None:
-                    fail(f"joint {joint.name!r} has no OFFSET", line)
-                if not stack:
-                    root_closed = True
-        elif kind == "offset":
-            if not stack:
-                fail("OFFSET outside a joint", line)
-            what, info = stack[-1]
-            if what == "end":
-                if info[0] is not None:
-                    fail("End Site has a second OFFSET", line)
-                info[0] = value
-            else:
-                joint = joints[int(info)]
-                if joint.offset is not None:
-                    fail(f"joint {joint.name!r} has a second OFFSET", line)
-                joint.offset = value
-        elif kind == "channels":
-            if not stack or stack[-1][0] != "joint":
-                fail("CHANNELS outside a joint", line)
-            joint = joints[int(stack[-1][1])]
-            if joint.has_channels:
-                fail(f"joint {joint.name!r} has a second CHANNELS line", line)
-            joint.channels = value
-            joint.has_channels = True
-    motion_n = motion_line + 1
-    if pending is not None:
-        fail(f"expected '{{' after the {pending[0].upper()} on line {pending[2]}", motion_n)
-    if stack:
-        fail(f"{len(stack)} block(s) not closed before MOTION (missing '}}')", motion_n)
-    if not joints:
-        fail("HIERARCHY holds no ROOT", motion_n)
-    return joints, end_parents, end_offsets, motion_line
-
-
 def _parse_motion_header(lines: list[str], motion_line: int, path: Path) -> tuple[int, float, int]:
     """``Frames``, ``Frame Time`` and the 0-based index of the last header line."""
     index = motion_line + 1
@@ -356,7 +151,7 @@ def _parse_motion_header(lines: list[str], motion_line: int, path: Path) -> tupl
             header.append(index)
         index += 1
     if not header:
-        raise ParseError("MOTION without a 'Frames:' line", path=path, line=_last_line(lines))
+        raise ParseError("MOTION without a 'Frames:' line", path=path, line=last_line(lines))
     m = _FRAMES_RE.match(lines[header[0]])
     if m is None:
         raise ParseError(f"expected 'Frames: N', found {lines[header[0]].strip()[:60]!r}",
@@ -368,7 +163,7 @@ def _parse_motion_header(lines: list[str], motion_line: int, path: Path) -> tupl
     if frames < 0:
         raise ParseError(f"Frames: must not be negative, got {frames}", path=path, line=header[0] + 1)
     if len(header) < 2:
-        raise ParseError("missing 'Frame Time:' line", path=path, line=_last_line(lines))
+        raise ParseError("missing 'Frame Time:' line", path=path, line=last_line(lines))
     m = _FRAME_TIME_RE.match(lines[header[1]])
     if m is None:
         raise ParseError(f"expected 'Frame Time: seconds', found {lines[header[1]].strip()[:60]!r}",
@@ -440,7 +235,7 @@ def _parse_frames(block: bytes, first_line: int, frames: int, channels: int, pat
     return values.reshape(frames, channels)
 
 
-def _unique_names(names: list[str]) -> list[str]:
+def unique_names(names: list[str]) -> list[str]:
     """Names made unique: a repeat gets ``_1``, ``_2``, ... (skipping suffixes already taken)."""
     taken = set(names)
     seen: set[str] = set()
@@ -465,10 +260,10 @@ def skeleton_size(skeleton: Skeleton) -> float:
     return size if size > 0 else 1.0
 
 
-def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: list[np.ndarray],
+def _build_motion(joints: list[BvhJoint], end_parents: list[int], end_offsets: list[np.ndarray],
                   values: np.ndarray, frame_time: float, name: str) -> Motion:
     offsets = np.stack([j.offset for j in joints])
-    skeleton = Skeleton(tuple(_unique_names([j.name for j in joints])), [j.parent for j in joints], offsets,
+    skeleton = Skeleton(tuple(unique_names([j.name for j in joints])), [j.parent for j in joints], offsets,
                         None, np.asarray(end_parents, dtype=np.int64),
                         np.asarray(end_offsets, dtype=np.float64).reshape(-1, 3))
     t = values.shape[0]
@@ -513,111 +308,3 @@ def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: lis
             translations[:, j] = tr
         translations[:, 0] = root_positions
     return Motion(skeleton, rotations, root_positions, 1.0 / frame_time, translations, name)
-
-
-# -- writing ------------------------------------------------------------------------------------------------
-
-
-def _sanitize_names(names: tuple[str, ...]) -> list[str]:
-    clean = [re.sub(r"\s+", "_", n.strip()) or f"joint{j}" for j, n in enumerate(names)]
-    # BVH reads braces as structure; keep them out of names.
-    clean = [n.replace("{", "_").replace("}", "_") for n in clean]
-    return _unique_names(clean)
-
-
-def _depth_first(skeleton: Skeleton) -> list[int]:
-    """Joint indices in depth-first order, the order BVH writes blocks and frame columns in."""
-    order: list[int] = []
-    stack = [0]
-    children = skeleton.children
-    while stack:
-        j = stack.pop()
-        order.append(j)
-        stack.extend(reversed(children[j]))
-    return order
-
-
-def animated_translation_joints(motion: Motion, tolerance: float = WRITE_TRANSLATION_TOLERANCE) -> np.ndarray:
-    """Non-root joints whose translation in ``motion`` differs from their rest offset somewhere by more
-    than ``tolerance`` times the skeleton's size. (K,) int"""
-    if motion.translations is None or motion.num_frames == 0:
-        return np.zeros(0, dtype=np.int64)
-    sk = motion.skeleton
-    diff = np.abs(motion.translations - sk.rest_offsets).max(axis=(0, 2))
-    diff[0] = 0.0
-    return np.flatnonzero(diff > tolerance * skeleton_size(sk))
-
-
-def _fmt(v: np.ndarray) -> str:
-    return " ".join("%.9g" % float(x) for x in v)
-
-
-def write_bvh(motion: Motion, path: str | Path, *, rotation_order: str = "ZXY") -> None:
-    """Write ``motion`` as a BVH file, atomically.
-
-    The root, and every joint whose translation is animated (``motion.translations`` differs from the rest
-    offset), get 6 channels (``Xposition Yposition Zposition`` then the rotations in ``rotation_order``);
-    the other joints get 3 rotation channels. BVH has no rest rotations, so the motion's local rotations
-    are written as the channel values and the skeleton's rest offsets as OFFSETs: FK positions are
-    unchanged. End sites become End Site blocks. Joint names have whitespace replaced by ``_`` (and are
-    made unique again); joints are written depth-first, which is the order a reader gets them back in.
-    Values carry 9 significant digits, enough for a round trip well inside 1e-5 of the character's size.
-    """
-    path = Path(path)
-    order = str(rotation_order).upper()
-    if len(order) != 3 or set(order) != set("XYZ"):
-        raise MomaError(f"rotation_order must be a permutation of 'XYZ', got {rotation_order!r}", path=path)
-    sk = motion.skeleton
-    names = _sanitize_names(sk.names)
-    animated = set(int(j) for j in animated_translation_joints(motion))
-    with_position = {0} | animated
-    translations = motion.local_translations()
-    ends_of: list[list[int]] = [[] for _ in range(sk.num_joints)]
-    for e, p in enumerate(sk.end_site_parents):
-        ends_of[int(p)].append(e)
-    rot_channels = " ".join(f"{a}rotation" for a in order)
-    out = ["HIERARCHY"]
-    dfs = _depth_first(sk)
-    # Emit blocks depth-first with an explicit stack of (joint, closing?) so deep chains need no recursion.
-    stack: list[tuple[int, bool]] = [(0, False)]
-    depth = 0
-    while stack:
-        j, closing = stack.pop()
-        if closing:
-            for e in ends_of[j]:
-                pad = "\t" * min(depth, MAX_INDENT)
-                out += [f"{pad}End Site", f"{pad}{{", f"{pad}\tOFFSET {_fmt(sk.end_site_offsets[e])}", f"{pad}}}"]
-            depth -= 1
-            out.append("\t" * min(depth, MAX_INDENT) + "}")
-            continue
-        pad = "\t" * min(depth, MAX_INDENT)
-        out.append(f"{pad}{'ROOT' if j == 0 else 'JOINT'} {names[j]}")
-        out.append(f"{pad}{{")
-        out.append(f"{pad}\tOFFSET {_fmt(sk.rest_offsets[j])}")
-        if j in with_position:
-            out.append(f"{pad}\tCHANNELS 6 Xposition Yposition Zposition {rot_channels}")
-        else:
-            out.append(f"{pad}\tCHANNELS 3 {rot_channels}")
-        depth += 1
-        stack.append((j, True))
-        stack.extend((c, False) for c in reversed(sk.children[j]))
-    t = motion.num_frames
-    columns = []
-    for j in dfs:
-        if j in with_position:
-            columns.append(motion.root_positions if j == 0 else translations[:, j])
-        columns.append(quat.to_euler(motion.rotations[:, j], order, degrees=True))
-    data = np.concatenate(columns, axis=1) if t else np.zeros((0, 0))
-    # Exact zeros print as "0" rather than "-0", and tiny Euler noise stays readable.
-    data = np.where(data == 0.0, 0.0, data)
-    out += ["MOTION", f"Frames: {t}", "Frame Time: %.9g" % (1.0 / motion.fps)]
-    header = "\n".join(out) + "\n"
-    body = ""
-    if t:
-        # One formatting call for the whole block, no Python loop over frames.
-        row = " ".join(["%.9g"] * data.shape[1])
-        body = ("\n".join([row] * t) % tuple(data.ravel().tolist())) + "\n"
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as f:
-            f.write(header)
-            f.write(body)
