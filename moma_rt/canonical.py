@@ -32,6 +32,7 @@ from .errors import MappingError
 from .motion import Motion
 from .skeleton import Skeleton, nearest_ancestor
 from .slots import SlotMapping, map_skeleton
+from .vectors import unit
 
 # Key limbs checked to decide whether a rest pose is a real standing pose, with their allowed angle to the
 # canonical direction (arms get room for A-poses).
@@ -40,12 +41,10 @@ _PLAUSIBLE = {"upper_leg_l": 45, "upper_leg_r": 45, "lower_leg_l": 45, "lower_le
               "lower_arm_r": 70}
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip(np.dot(_unit(a), _unit(b)), -1.0, 1.0))))
+    return float(np.degrees(np.arccos(np.clip(np.dot(unit(a), unit(b)), -1.0, 1.0))))
 
 
 @dataclass(frozen=True, eq=False)

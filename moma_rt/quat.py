@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .vectors import unit
+
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 
 
@@ -258,8 +260,8 @@ def between(u: np.ndarray, v: np.ndarray, fallback_axis: np.ndarray | None = Non
     For opposite directions the rotation is a half turn about ``fallback_axis`` (made perpendicular to
     ``u``) or, without one, about any axis perpendicular to ``u``.
     """
-    u = _unit(np.asarray(u, dtype=np.float64))
-    v = _unit(np.asarray(v, dtype=np.float64))
+    u = unit(np.asarray(u, dtype=np.float64))
+    v = unit(np.asarray(v, dtype=np.float64))
     u, v = np.broadcast_arrays(u, v)
     d = np.sum(u * v, axis=-1, keepdims=True)
     q = np.concatenate([1.0 + d, np.cross(u, v)], axis=-1)
@@ -272,7 +274,7 @@ def between(u: np.ndarray, v: np.ndarray, fallback_axis: np.ndarray | None = Non
         axis = trial - np.sum(trial * u, axis=-1, keepdims=True) * u
         n = np.linalg.norm(axis, axis=-1, keepdims=True)
         alt = np.cross(u, np.array([0.0, 0.0, 1.0]))
-        axis = np.where(n > 1e-6, axis / np.maximum(n, 1e-12), _unit(alt + 1e-12))
+        axis = np.where(n > 1e-6, axis / np.maximum(n, 1e-12), unit(alt + 1e-12))
         half_turn = np.concatenate([np.zeros(u.shape[:-1] + (1,)), axis], axis=-1)
         q = np.where(opposite[..., None], half_turn, q)
     return normalize(q)
@@ -285,16 +287,16 @@ def align_frames(primary_from: np.ndarray, secondary_from: np.ndarray,
     All (..., 3) -> (..., 4). A secondary parallel to its primary degrades to :func:`between`.
     """
     def frame(p, s):
-        p = _unit(p)
+        p = unit(p)
         s = s - np.sum(s * p, axis=-1, keepdims=True) * p
-        s = _unit(s)
+        s = unit(s)
         return np.stack([p, s, np.cross(p, s)], axis=-1)  # columns
 
     pf, sf = np.asarray(primary_from, float), np.asarray(secondary_from, float)
     pt, st = np.asarray(primary_to, float), np.asarray(secondary_to, float)
     pf, sf, pt, st = np.broadcast_arrays(pf, sf, pt, st)
-    perp_f = np.linalg.norm(sf - np.sum(sf * _unit(pf), -1, keepdims=True) * _unit(pf), axis=-1)
-    perp_t = np.linalg.norm(st - np.sum(st * _unit(pt), -1, keepdims=True) * _unit(pt), axis=-1)
+    perp_f = np.linalg.norm(sf - np.sum(sf * unit(pf), -1, keepdims=True) * unit(pf), axis=-1)
+    perp_t = np.linalg.norm(st - np.sum(st * unit(pt), -1, keepdims=True) * unit(pt), axis=-1)
     m = frame(pt, st) @ np.swapaxes(frame(pf, sf), -1, -2)
     q = from_matrix(m)
     degenerate = (perp_f < 1e-6) | (perp_t < 1e-6)
@@ -314,7 +316,3 @@ def to_xyzw(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q)
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
 
-
-def _unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.maximum(n, eps)

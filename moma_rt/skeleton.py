@@ -15,6 +15,7 @@ import numpy as np
 
 from . import quat
 from .errors import InvalidDataError
+from .vectors import cross
 
 
 # Hierarchies with more levels than this take the lean level loop (:meth:`Skeleton._fk_deep`); every real
@@ -35,21 +36,13 @@ def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    ux, uy, uz = u[..., 0], u[..., 1], u[..., 2]
-    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    out[..., 0] = uy * vz - uz * vy
-    out[..., 1] = uz * vx - ux * vz
-    out[..., 2] = ux * vy - uy * vx
-    return out
 
 
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """:func:`quat.rotate`, lean like :func:`_mul`."""
     u = q[..., 1:]
-    t = 2.0 * _cross(u, v)
-    return v + q[..., :1] * t + _cross(u, t)
+    t = 2.0 * cross(u, v)
+    return v + q[..., :1] * t + cross(u, t)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

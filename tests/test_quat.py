@@ -114,3 +114,14 @@ def test_continuous_on_short_tracks():
     np.testing.assert_array_equal(quat.continuous(one), one)
     assert quat.continuous(np.zeros((0, 3, 4))).shape == (0, 3, 4)
     assert quat.continuity_signs(np.zeros((0, 3, 4))).shape == (0, 3)
+
+
+def test_vector_helpers_match_numpy():
+    from moma_rt import vectors
+
+    a, b = rng.normal(size=(7, 5, 3)), rng.normal(size=(5, 3))
+    np.testing.assert_allclose(vectors.cross(a, b), np.cross(a, b), atol=1e-12)
+    np.testing.assert_allclose(vectors.dot(a, b), np.sum(a * b, axis=-1), atol=1e-12)
+    u = vectors.unit(a)
+    np.testing.assert_allclose(np.linalg.norm(u, axis=-1), 1.0, atol=1e-12)
+    np.testing.assert_array_equal(vectors.unit(np.zeros((2, 3))), np.zeros((2, 3)))

@@ -4,15 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+from ...vectors import cross, dot
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("...i,...i->...", a, b)
+
+
 
 
 def face_boxes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -45,19 +41,19 @@ def face_boxes_t(vertices: np.ndarray, faces_t: np.ndarray) -> tuple[np.ndarray,
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Triangle areas. (V, 3), (F, 3) -> (F,)"""
     t = vertices[faces]
-    n = _cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    return 0.5 * np.sqrt(_dot(n, n))
+    n = cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    return 0.5 * np.sqrt(dot(n, n))
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (zero for vertices of degenerate faces only). -> (V, 3)"""
     t = vertices[faces]
-    n = _cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    n = cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
     out = np.zeros_like(vertices)
     for k in range(3):
         for c in range(3):
             out[:, c] += np.bincount(faces[:, k], weights=n[:, c], minlength=vertices.shape[0])
-    length = np.sqrt(_dot(out, out))
+    length = np.sqrt(dot(out, out))
     return out / np.maximum(length, 1e-300)[:, None]
 
 
@@ -82,7 +78,7 @@ def _edges_pierce(p: np.ndarray, dp: np.ndarray, q: np.ndarray, nq: np.ndarray) 
         # x lies in q's plane; it is inside q when it is on the inner side of all three edges.
         inside = crosses.copy()
         for a, b in ((0, 1), (1, 2), (2, 0)):
-            inside &= _dot(_cross(q[:, b] - q[:, a], x - q[:, a]), nq) >= 0.0
+            inside &= dot(cross(q[:, b] - q[:, a], x - q[:, a]), nq) >= 0.0
         hit |= inside
     return hit
 
@@ -101,14 +97,14 @@ def triangles_intersect(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     result = np.zeros(n, dtype=bool)
     if n == 0:
         return result
-    nq = _cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])
+    nq = cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])
     dp = np.einsum("nkc,nc->nk", p - q[:, :1], nq)
     straddle = ~(np.all(dp > 0, axis=1) | np.all(dp < 0, axis=1))
     idx = np.flatnonzero(straddle)
     if idx.size == 0:
         return result
     p, q, nq, dp = p[idx], q[idx], nq[idx], dp[idx]
-    np_ = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    np_ = cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     dq = np.einsum("nkc,nc->nk", q - p[:, :1], np_)
     straddle = ~(np.all(dq > 0, axis=1) | np.all(dq < 0, axis=1))
     keep = np.flatnonzero(straddle)

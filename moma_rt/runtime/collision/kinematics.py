@@ -25,12 +25,9 @@ import scipy.sparse as sp
 
 from ... import quat
 from ...skeleton import Skeleton
+from ...vectors import cross
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def exp_and_right_jacobian(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -244,7 +241,7 @@ class PointSet:
                grad_points: np.ndarray) -> np.ndarray:
         """World torques on the variable joints from gradients on the points (num_points, 3). -> (n, 3)"""
         g = grad_points[self.point] * self.weight[:, None]
-        t1 = self.torque_matrix @ _cross(entry_points, g)
+        t1 = self.torque_matrix @ cross(entry_points, g)
         t2 = self.torque_matrix @ g
         nv = self.pose.variable.shape[0]
-        return t1 - _cross(state["pos"][:nv], t2)
+        return t1 - cross(state["pos"][:nv], t2)

@@ -22,18 +22,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...vectors import cross, dot
 from .parts import separable_joint_pairs
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross is slow on small batches; this is the same product for (..., 3) arrays.
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("...i,...i->...", a, b)
 
 
 def psi(h: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -59,14 +53,14 @@ def receiver_frames(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> dict[str, np
     """
     u = b - a
     w = c - a
-    big_n = _cross(u, w)
-    nn = _dot(big_n, big_n)
+    big_n = cross(u, w)
+    nn = dot(big_n, big_n)
     nl = np.sqrt(nn)
-    uu = _dot(u, u)
-    ww = _dot(w, w)
+    uu = dot(u, u)
+    ww = dot(w, w)
     m = uu[:, None] * w - ww[:, None] * u
-    q = _cross(m, big_n)
-    ql = np.sqrt(_dot(q, q))
+    q = cross(m, big_n)
+    ql = np.sqrt(dot(q, q))
     centre = a + q / (2.0 * nn)[:, None]
     radius = ql / (2.0 * nn)
     normal = big_n / nl[:, None]
@@ -81,20 +75,20 @@ def receiver_backward(fr: dict[str, np.ndarray], g_centre: np.ndarray, g_normal:
     two_nn = 2.0 * nn
     # normal = N / |N|
     n = fr["normal"]
-    g_big_n = (g_normal - _dot(g_normal, n)[:, None] * n) / nl[:, None]
+    g_big_n = (g_normal - dot(g_normal, n)[:, None] * n) / nl[:, None]
     # centre = a + q / (2 nn), radius = |q| / (2 nn)
     g_q = g_centre / two_nn[:, None] + (g_radius / (two_nn * np.maximum(ql, 1e-300)))[:, None] * q
-    g_nn = -_dot(g_centre, q) / (two_nn * nn) - g_radius * ql / (two_nn * nn)
+    g_nn = -dot(g_centre, q) / (two_nn * nn) - g_radius * ql / (two_nn * nn)
     g_big_n = g_big_n + 2.0 * g_nn[:, None] * big_n
     # q = m x N
-    g_m = _cross(big_n, g_q)
-    g_big_n = g_big_n + _cross(g_q, m)
+    g_m = cross(big_n, g_q)
+    g_big_n = g_big_n + cross(g_q, m)
     # m = uu w - ww u
-    g_w = fr["uu"][:, None] * g_m - 2.0 * _dot(g_m, u)[:, None] * w
-    g_u = -fr["ww"][:, None] * g_m + 2.0 * _dot(g_m, w)[:, None] * u
+    g_w = fr["uu"][:, None] * g_m - 2.0 * dot(g_m, u)[:, None] * w
+    g_u = -fr["ww"][:, None] * g_m + 2.0 * dot(g_m, w)[:, None] * u
     # N = u x w
-    g_u = g_u + _cross(w, g_big_n)
-    g_w = g_w + _cross(g_big_n, u)
+    g_u = g_u + cross(w, g_big_n)
+    g_w = g_w + cross(g_big_n, u)
     g_a = g_centre - g_u - g_w
     return g_a, g_u, g_w
 
@@ -275,8 +269,8 @@ def _within_reach(vertices: np.ndarray, faces: np.ndarray, vert: np.ndarray, rec
     t = vertices[faces[recv]]
     fr = receiver_frames(t[:, 0], t[:, 1], t[:, 2])
     e = vertices[vert] - fr["centre"]
-    h = _dot(e, fr["normal"])
-    rl = np.sqrt(np.maximum(_dot(e, e) - h * h, 0.0))
+    h = dot(e, fr["normal"])
+    rl = np.sqrt(np.maximum(dot(e, e) - h * h, 0.0))
     cone = fr["radius"] * (1.0 + np.maximum(-h, 0.0) / sigma)
     return (h < sigma + reach) & (rl < cone + reach)
 

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...vectors import dot
 from .detect import CollisionModel
 from .parts import separable_joint_pairs
-from .penalty import _dot, _scatter, receiver_backward, receiver_frames, separable_hits
+from .penalty import _scatter, receiver_backward, receiver_frames, separable_hits
 
 
 class VertexPlan:
@@ -53,9 +54,9 @@ class VertexPlan:
         n = fr["normal"][r]
         radius = fr["radius"][r]
         e = x[vi] - fr["centre"][r]
-        h = _dot(e, n)
+        h = dot(e, n)
         rad = e - h[:, None] * n
-        rl = np.sqrt(_dot(rad, rad))
+        rl = np.sqrt(dot(rad, rad))
         s = rl / (2.0 * radius)
         near = s < 1.0
         w = np.where(near, (1.0 - s * s) ** 2, 0.0)
@@ -68,7 +69,7 @@ class VertexPlan:
         g_rl = g_s / (2.0 * radius)
         g_radius = -g_s * s / radius
         g_rad = (g_rl / np.maximum(rl, 1e-300))[:, None] * rad
-        g_h = g_h - _dot(g_rad, n)
+        g_h = g_h - dot(g_rad, n)
         g_e = g_rad + g_h[:, None] * n
         g_n = -h[:, None] * g_rad + g_h[:, None] * e
         nrec = rc.shape[0]
