@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import quat
 from ..baseline import ground_offset, same_rig, scale_root_motion
 from ..canonical import CanonicalRig
 from ..character import Character
@@ -40,6 +41,13 @@ class EvalContext:
     def fps(self) -> float:
         """The network's frame rate: every protocol runs its clips at it."""
         return float(self.retargeter.session.fps)
+
+    @property
+    def mean_local(self) -> np.ndarray:
+        """The model's fill mean pose (per-slot local rotations, (S, 4)); the identity for a contract-1 model,
+        which has none (its mean-pose rows then show the rest pose)."""
+        mean = self.retargeter.session.info.mean_local_array()
+        return quat.identity((self.retargeter.session.info.slots.num_slots,)) if mean is None else mean
 
     def say(self, text: str) -> None:
         if self.log is not None:

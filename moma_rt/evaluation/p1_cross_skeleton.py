@@ -8,7 +8,6 @@ import time
 
 import numpy as np
 
-from .. import quat
 from ..baseline import retarget_copy
 from ..canonical import CanonicalRig, canonical_rig
 from ..errors import MomaError
@@ -62,9 +61,7 @@ def p1_removed_joints(rig: CanonicalRig, drop_slot) -> list[int]:
 def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> dict:
     """Protocol P1 on each clip with fingers (at least 10 finger slots). See the module docstring."""
     slots = default_slots()
-    mean_local = ctx.retargeter.session.info.mean_local_array()
-    if mean_local is None:
-        mean_local = quat.identity((slots.num_slots,))
+    mean_local = ctx.mean_local
     rows: list[dict] = []
     skipped: list[str] = []
     for ref in clips:

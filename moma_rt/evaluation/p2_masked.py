@@ -9,7 +9,7 @@ import zlib
 
 import numpy as np
 
-from .. import features, quat
+from .. import features
 from ..canonical import canonical_rig
 from ..errors import MomaError
 from ..slots import default_slots
@@ -32,9 +32,7 @@ def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
     slots = default_slots()
     hips = slots.index("hips")
     session = ctx.retargeter.session
-    mean_local = session.info.mean_local_array()
-    if mean_local is None:  # a contract-1 model has none; the mean-pose row then shows the rest pose
-        mean_local = quat.identity((slots.num_slots,))
+    mean_local = ctx.mean_local
     rows: list[dict] = []
     skipped: list[str] = []
     for ref in clips:
