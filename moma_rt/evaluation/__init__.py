@@ -1,4 +1,4 @@
-"""``moma-eval``: protocols P1 to P4 of DESIGN.md on a data folder, as Markdown tables, JSON and plots.
+"""``moma-eval``: protocols P1 to P4 (docs/evaluation.md) on a data folder, as Markdown tables, JSON and plots.
 
     >>> from moma_rt.evaluation import main
     >>> main(["--quick", "--model", "tiny.onnx", "--out", "eval_out"])

@@ -1,4 +1,4 @@
-"""The evaluation protocols P1 to P4 of DESIGN.md, on real data (definitions: docs/evaluation.md).
+"""The evaluation protocols P1 to P4 on real data (definitions: docs/evaluation.md, metrics: docs/design.md).
 
 - :func:`run_p1`: cross-skeleton with real ground truth: a clip with fingers loses joints, is retargeted back
   onto its own full rig, and is compared with itself (copy, nearest-parent fill, MoMa).

@@ -116,7 +116,7 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, data: Path | None = 
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.onnx"
         with warnings.catch_warnings():
-            # The TorchScript exporter gives a faster graph than the dynamo one here (DESIGN.md).
+            # The TorchScript exporter gives a faster graph than the dynamo one here (docs/design.md).
             warnings.simplefilter("ignore", DeprecationWarning)
             torch.onnx.export(model, example, str(raw), input_names=list(INPUT_NAMES), output_names=[OUTPUT_ROTATIONS],
                               dynamic_axes={INPUT_ROTATIONS: {0: "batch", 1: "window"},

@@ -1,4 +1,4 @@
-"""Evaluation metrics of retargeted motion (DESIGN.md "Metrics"). numpy only.
+"""Evaluation metrics of retargeted motion (definitions: docs/design.md, "Metrics"). numpy only.
 
 Every length is divided by the character's height, so numbers compare across characters.
 

@@ -15,7 +15,7 @@ by ``omega x (y_e - w_e P_j)``, so the world torque is
 ``tau_j = sum_{e in subtree(j)} y_e x g_e - P_j x sum_{e in subtree(j)} w_e g_e`` with
 ``y_e = w_e (W_a z_e + P_a)`` and ``g_e`` the gradient on the entry's point. The increment's gradient is then
 ``J_r(delta_j)^T W_j^T tau_j`` (``J_r`` the right Jacobian of SO(3)). This is the ancestor-aggregated skin
-weight trick of DESIGN.md, kept exact for vertices whose influences straddle a subtree boundary.
+weight trick of docs/design.md, kept exact for vertices whose influences straddle a subtree boundary.
 """
 
 from __future__ import annotations
