@@ -30,3 +30,22 @@ def test_cited_docs_exist_and_design_is_in_the_repository():
                 missing.setdefault(rel, []).append(name)
     assert not outside, f"these cite DESIGN.md, which is not in the repository (use docs/design.md): {outside}"
     assert not missing, f"cited docs that do not exist: {missing}"
+
+
+def test_architecture_names_every_module_and_command():
+    import tomllib
+
+    from moma_rt.paths import PACKAGE_DIR
+
+    text = (REPO_ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    modules = [p for p in PACKAGE_DIR.rglob("*.py") if p.name != "__init__.py"]
+    assert len(modules) > 60
+    unnamed = sorted(str(p.relative_to(PACKAGE_DIR)) for p in modules if f"{p.name}`" not in text
+                     and f"{p.name} " not in text and f"{p.name}," not in text and f"{p.name})" not in text)
+    assert not unnamed, f"docs/architecture.md does not name these modules: {unnamed}"
+    scripts = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]["scripts"]
+    # moma-rt's subcommands, as moma_rt/cli.py dispatches them.
+    sub = re.findall(r'"(\w+)": _\w+', (PACKAGE_DIR / "cli.py").read_text(encoding="utf-8"))
+    assert set(sub) >= {"map", "clips", "info", "preview"}
+    commands = sorted(scripts) + [f"moma-rt {c}" for c in sub]
+    assert not [c for c in commands if f"`{c}" not in text], "docs/architecture.md lacks a command"
