@@ -15,7 +15,7 @@ by ``omega x (y_e - w_e P_j)``, so the world torque is
 ``tau_j = sum_{e in subtree(j)} y_e x g_e - P_j x sum_{e in subtree(j)} w_e g_e`` with
 ``y_e = w_e (W_a z_e + P_a)`` and ``g_e`` the gradient on the entry's point. The increment's gradient is then
 ``J_r(delta_j)^T W_j^T tau_j`` (``J_r`` the right Jacobian of SO(3)). This is the ancestor-aggregated skin
-weight trick of DESIGN.md, kept exact for vertices whose influences straddle a subtree boundary.
+weight trick of docs/design.md, kept exact for vertices whose influences straddle a subtree boundary.
 """
 
 from __future__ import annotations
@@ -25,12 +25,9 @@ import scipy.sparse as sp
 
 from ... import quat
 from ...skeleton import Skeleton
+from ...vectors import cross
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def exp_and_right_jacobian(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -93,12 +90,7 @@ class FramePose:
         slot[self.variable] = np.arange(nv)
         parents = skeleton.parents
         # anchor[k]: slot of the nearest variable ancestor-or-self of k, or nv ("fixed": identity, origin).
-        anchor = np.full(nj, nv, dtype=np.int64)
-        for k in range(nj):
-            if slot[k] >= 0:
-                anchor[k] = slot[k]
-            elif parents[k] >= 0:
-                anchor[k] = anchor[parents[k]]
+        anchor = skeleton.inherit(slot, slot >= 0, default=nv)
         self.anchor = anchor
         var_parent = np.array([anchor[parents[j]] if parents[j] >= 0 else nv for j in self.variable],
                               dtype=np.int64)
@@ -235,11 +227,9 @@ class PointSet:
         self.num_points = num_points
         e = point.shape[0]
         self.gather = sp.csr_matrix((weight, (point, np.arange(e))), shape=(num_points, e))
-        nv = pose.variable.shape[0]
         # torque_matrix[i, e] = 1 when entry e is anchored in the subtree of variable slot i.
         mask = pose.subtree[:, anchor]  # (n, E)
         self.torque_matrix = sp.csr_matrix(mask.astype(np.float64))
-        self._fixed = anchor == nv
 
     def positions(self, state: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Point positions (num_points, 3) and the unweighted entry points W_a z + P_a (E, 3)."""
@@ -251,7 +241,7 @@ class PointSet:
                grad_points: np.ndarray) -> np.ndarray:
         """World torques on the variable joints from gradients on the points (num_points, 3). -> (n, 3)"""
         g = grad_points[self.point] * self.weight[:, None]
-        t1 = self.torque_matrix @ _cross(entry_points, g)
+        t1 = self.torque_matrix @ cross(entry_points, g)
         t2 = self.torque_matrix @ g
         nv = self.pose.variable.shape[0]
-        return t1 - _cross(state["pos"][:nv], t2)
+        return t1 - cross(state["pos"][:nv], t2)

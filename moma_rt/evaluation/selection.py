@@ -19,15 +19,14 @@ from __future__ import annotations
 
 import fnmatch
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ...errors import ClipNotFoundError, MomaError
-from ...paths import PACKAGE_DIR
-from ...slots import SlotSet
+from ..errors import ClipNotFoundError, MomaError
+from ..paths import PACKAGE_DIR
+from ..slots import SlotSet
 
 SPLIT_FILE = PACKAGE_DIR / "models" / "split_v1.json"
 
@@ -117,7 +116,7 @@ class ClipRef:
     clip: str | None = None
 
     def load(self):
-        from ...io import load_motion
+        from ..io import load_motion
         return load_motion(self.path, clip=self.clip)
 
 
@@ -127,7 +126,7 @@ class CharacterRef:
     path: Path
 
     def load(self):
-        from ...io import load_character
+        from ..io import load_character
         return load_character(self.path)
 
 
@@ -157,7 +156,7 @@ def resolve_clips(patterns, data: Path, unmatched: list[str] | None = None) -> l
     A pattern that matches nothing raises ClipNotFoundError, or, given an ``unmatched`` list, is appended
     to it (the split's patterns: a stale entry should be reported, not stop the evaluation).
     """
-    from ...io import list_clips
+    from ..io import list_clips
 
     out: list[ClipRef] = []
     seen = set()
@@ -203,18 +202,6 @@ def resolve_characters(patterns, data: Path) -> list[CharacterRef]:
 # --------------------------------------------------------------------------------------------------------
 # Pair classes from slot sets
 
-_DIGITS = re.compile(r"\d+$")
-
-
-def chain_of(slots: SlotSet, s: int) -> str:
-    """The chain a slot lies on: its name without side and link number (``index2_l`` -> ``index``,
-    ``spine1`` -> ``spine``, ``toe_end_l`` -> ``toe_end``)."""
-    name = slots.names[s]
-    if name.endswith(("_l", "_r")):
-        name = name[:-2]
-    return _DIGITS.sub("", name)
-
-
 def limb_of(slots: SlotSet, s: int) -> str | None:
     """The limb a slot belongs to, or None for the hips (the root) and face/end leaves.
 
@@ -225,7 +212,7 @@ def limb_of(slots: SlotSet, s: int) -> str | None:
     if kind in ("face", "end") or name == "hips":
         return None
     if kind == "finger":
-        return f"{chain_of(slots, s)}{name[-2:]}"
+        return f"{slots.chains[s]}{name[-2:]}"
     if group.startswith("hand_"):
         return "arm_" + group[-1]
     if group == "torso":
