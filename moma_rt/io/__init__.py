@@ -6,7 +6,7 @@
 | .glb, .gltf          | Character, Motion (clip)| GLB: character + clip |
 | .npz                 | Motion (lossless)       | Motion             |
 | .txt, .json          | Motion (DeepMimic)      |                    |
-| .fbx                 | Character, Motion (take)| (write GLB instead)|
+| .fbx                 | Character, Motion (take)| through Blender: character + clip |
 
 I/O knows nothing of the network or the optimizer.
 """
@@ -93,7 +93,8 @@ def list_clips(path: str | Path) -> list[str]:
 
 
 def save_motion(motion: Motion, path: str | Path, character: Character | None = None, **options) -> Path:
-    """Write ``motion`` as BVH, NPZ, or GLB (which needs the skinned ``character`` it animates).
+    """Write ``motion`` as BVH, NPZ, GLB or FBX (GLB and FBX need the skinned ``character`` it animates; FBX
+    needs Blender, see :mod:`moma_rt.io.blender`).
 
     Writes are atomic: on any failure no file (or the old one) is left at ``path``.
     """
@@ -110,7 +111,11 @@ def save_motion(motion: Motion, path: str | Path, character: Character | None = 
             raise UnsupportedFormatError("writing a GLB needs the character the motion animates", path=path)
         from .gltf import write_glb
         write_glb(character, motion, path, **options)
+    elif ext == ".fbx":
+        if character is None:
+            raise UnsupportedFormatError("writing an FBX needs the character the motion animates", path=path)
+        from .blender import write_fbx
+        write_fbx(character, motion, path, **options)
     else:
-        hint = " (moma-rt reads FBX but writes GLB: Unreal, Unity and Blender import it)" if ext == ".fbx" else ""
-        raise UnsupportedFormatError(f"cannot write {ext!r}; use .bvh, .glb or .npz{hint}", path=path)
+        raise UnsupportedFormatError(f"cannot write {ext!r}; use .bvh, .glb, .fbx or .npz", path=path)
     return path

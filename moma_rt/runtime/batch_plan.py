@@ -31,7 +31,7 @@ from ..errors import MomaError
 from ..io import list_clips
 
 MOTION_SUFFIXES = (".bvh", ".npz", ".glb", ".gltf", ".fbx", ".txt", ".json")
-FORMATS = ("bvh", "glb", "npz")
+FORMATS = ("bvh", "glb", "npz", "fbx")  # fbx: through Blender (moma_rt.io.blender)
 
 
 @dataclass(frozen=True)

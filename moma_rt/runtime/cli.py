@@ -47,7 +47,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("sources", nargs="*", help="motion files, folders or globs (BVH, GLB/glTF, NPZ, DeepMimic)")
     p.add_argument("--target", help="target character (skinned GLB/glTF, or a BVH skeleton)")
     p.add_argument("--out", default=None, help="output folder (default: out/, or moma_demo/ with --demo)")
-    p.add_argument("--format", choices=FORMATS, default="glb", help="output format (default glb)")
+    p.add_argument("--format", choices=FORMATS, default="glb",
+                   help="output format (default glb; fbx needs Blender, see docs/fbx.md)")
     p.add_argument("--model", default=None, help="exported .onnx model (default: the bundled model)")
     p.add_argument("--method", choices=("moma", "copy"), default="moma", help="network or copy baseline")
     p.add_argument("--no-optimize", action="store_true", help="skip the collision optimizer")
