@@ -66,6 +66,14 @@ class Blender:
                 "--", *map(str, args)]
 
 
+def fbx_fps(fps: float) -> float:
+    """The frame rate the FBX gets: a rate within 1e-4 (relative) of a whole number is that number (a BVH
+    frame time of 0.0333333 s is 30 fps, which FBX stores as a standard time mode), others stay as they are
+    (29.97 is a custom rate)."""
+    whole = round(float(fps))
+    return float(whole) if whole >= 1 and abs(fps - whole) <= 1e-4 * fps else float(fps)
+
+
 def _kind_of(executable: str) -> str:
     return "python" if Path(executable).name.lower().startswith("python") else "blender"
 
@@ -133,7 +141,8 @@ def glb_to_fbx(glb: str | Path, fbx: str | Path, *, fps: float, clip_name: str |
     Args:
         glb: a GLB moma-rt wrote (the animation to export is its first).
         fbx: output path; written only when Blender succeeded and the file is an FBX.
-        fps: the animation's frame rate (Blender keys frames, so the scene is set to it before the import).
+        fps: the animation's frame rate (Blender keys frames, so the scene is set to it before the import;
+            a rate within 1e-4 of a whole number is rounded to it, :func:`fbx_fps`).
         clip_name: the FBX take's name (default: the GLB's first animation's name).
 
     Returns:
@@ -147,7 +156,7 @@ def glb_to_fbx(glb: str | Path, fbx: str | Path, *, fps: float, clip_name: str |
     with tempfile.TemporaryDirectory(prefix="moma-fbx-") as tmp:
         out = Path(tmp) / "out.fbx"
         result = Path(tmp) / "result.json"
-        options = {"fps": float(fps), "clip_name": clip_name}
+        options = {"fps": fbx_fps(fps), "clip_name": clip_name}
         run_blender(FBX_SCRIPT, [str(glb), str(out), str(result), json.dumps(options)], path=fbx, timeout=timeout,
                     blender=blender)
         try:

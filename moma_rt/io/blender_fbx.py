@@ -8,15 +8,15 @@ It imports only ``bpy`` and the standard library (it runs in Blender's Python, o
 
 Steps: an empty scene at the clip's frame rate; ``import_scene.gltf`` (Blender's own bone orientation, so
 the FBX's bones point at their children as Maya/Unreal rigs do); the armature keeps the action of the GLB's
-first animation (the one moma-rt wrote) and is renamed ``Armature`` (Unreal then drops that node instead of
-adding a root bone); the scene's frame range is the action's; ``export_scene.fbx`` with the options in
+first animation (the one moma-rt wrote; the file's other clips are not exported) and is renamed ``Armature`` (Unreal then drops that node instead of
+adding a root bone); the scene (hence the take) is named after the clip and its frame range is the
+action's; ``export_scene.fbx`` with the options in
 :data:`EXPORT`. RESULT.json gets what was exported (bones, meshes, frames, take), for the caller's checks.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import sys
 
 # What studios' importers expect (Unreal 5, Unity, Maya, MotionBuilder):
@@ -79,8 +79,9 @@ def convert(glb: str, fbx: str, options: dict) -> dict:
     arm.name = "Armature"
     take = options.get("clip_name") or action.name
     action.name = take
-    start, end = action.frame_range
-    scene.frame_start, scene.frame_end = int(math.floor(start + 1e-6)), int(math.floor(end + 1e-6))
+    scene.name = take  # the exporter names the one take after the scene
+    start, end = action.frame_range  # keys at glTF time * fps, a float32 product: round, never floor
+    scene.frame_start, scene.frame_end = int(round(start)), int(round(end))
     scene.frame_set(scene.frame_start)
     meshes = [o for o in scene.objects if o.type == "MESH"]
     bpy.ops.export_scene.fbx(filepath=fbx, **EXPORT)

@@ -74,10 +74,10 @@ def run_batch(sources: list[str], settings: BatchSettings, shard: tuple[int, int
     if settings.format not in FORMATS:
         raise MomaError(f"format must be one of {FORMATS}, got {settings.format!r}")
     t0 = time.time()
-    check_writable_folder(settings.out)  # before any work: not after an hour of compute
     if settings.format == "fbx":
         from ..io.blender import find_blender
-        find_blender()  # no Blender: say so before any work
+        find_blender()  # no Blender: say so before any work (and before making --out)
+    check_writable_folder(settings.out)  # before any work: not after an hour of compute
     plan = plan_batch(sources, settings, shard, dependencies(settings), settings_fingerprint(settings))
     report = BatchReport(settings=asdict(settings), shard=f"{shard[0]}/{shard[1]}", inputs=plan.inputs,
                          skipped=plan.skipped, failed=plan.failed, cleaned=plan.cleaned)

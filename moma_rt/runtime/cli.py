@@ -71,6 +71,9 @@ def run_demo(args) -> int:
     from ..motion import remove_joints
     from .retargeter import Retargeter
 
+    if args.format == "fbx":
+        from ..io.blender import find_blender
+        find_blender()  # no Blender: say so before any work
     out = Path(args.out or "moma_demo")
     character = demo_character()
     source = remove_joints(demo_motion(), DEMO_REMOVED)
