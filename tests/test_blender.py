@@ -266,12 +266,21 @@ def test_fbx_reads_back_with_our_reader(retarget, fbx):
     assert err.max() < POSITION_TOL, f"the FBX's joints are {err.max():.2e} m off our FK"
 
 
-def test_fbx_character_reads_back(retarget, fbx):
+def test_fbx_character_reads_back_and_skins_like_ours(retarget, fbx):
+    """The FBX's skinned mesh, posed by the FBX's own take, is our skinned mesh (as point sets: the FBX's
+    vertex order is Blender's)."""
     pytest.importorskip("ufbx", reason='reading the FBX back needs ufbx: pip install "moma-rt[fbx]"')
+    from scipy.spatial import cKDTree
     result, _, _ = retarget
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         c = load_character(fbx)
+        back = load_motion(fbx)
+    assert c.skeleton.names == back.skeleton.names
     assert sorted(c.skeleton.names) == sorted(result.character.skeleton.names)
-    assert c.num_faces == result.character.num_faces
-    assert abs(c.height - result.character.height) < 1e-3  # metres both: no 100x unit slip
+    assert c.num_vertices == result.character.num_vertices and c.num_faces == result.character.num_faces
+    f = result.motion.num_frames // 2
+    theirs = c.skin(*(x[f] for x in back.fk()))
+    ours = result.character.skin(*(x[f] for x in result.motion.fk()))
+    d = max(cKDTree(ours).query(theirs)[0].max(), cKDTree(theirs).query(ours)[0].max())
+    assert d < SKIN_TOL, f"the FBX's skinned mesh is {d:.2e} m off ours"
