@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from moma_rt import quat
 from moma_rt.demo import demo_character, demo_motion
 from moma_rt.errors import InvalidDataError, MomaError, OptionalDependencyError
 from moma_rt.io import blender as bridge
@@ -37,8 +38,11 @@ FRAMES = 24  # a second of the clip: Blender's startup dominates anyway
 # down the chain, 2 m from the origin, is then within about 20 * 6e-8 * 2 m = 2.4e-6 m. 1e-4 m (0.1 mm)
 # leaves a margin of 40 for Blender's own matrix products, and is 1000x below any real mistake (a wrong
 # axis, unit or frame offset moves joints by centimetres or more).
+# Measured (Soldier, 24 frames): Blender's bone heads 4.6e-6 m, the FBX read back 4.3e-6 m, skinned meshes
+# 4.0e-6 m (Blender) and 2.5e-6 m (FBX) off ours. Rotations: float32 quaternions, 1e-7 rad a step.
 POSITION_TOL = 1e-4
 SKIN_TOL = 1e-4
+ROTATION_TOL = 1e-4  # radians
 
 
 def _blender_or_skip():
@@ -259,11 +263,17 @@ def test_fbx_reads_back_with_our_reader(retarget, fbx):
     assert back.num_frames == ours_motion.num_frames
     assert back.fps == pytest.approx(ours_motion.fps, rel=1e-4)  # 30.00003 (BVH 0.0333333 s) is written as 30
     assert back.name == ours_motion.name
-    _, ours = ours_motion.fk()
-    _, theirs = back.fk()
-    theirs = theirs[:, [back.skeleton.names.index(n) for n in names]]
+    order = [back.skeleton.names.index(n) for n in names]
+    ours_rot, ours = ours_motion.fk()
+    theirs_rot, theirs = (x[:, order] for x in back.fk())
     err = np.linalg.norm(theirs - ours, axis=-1)
     assert err.max() < POSITION_TOL, f"the FBX's joints are {err.max():.2e} m off our FK"
+    # Blender gives bones its own axes (each points at its child), so world rotations differ from ours by a
+    # constant per joint: ours^-1 * theirs is the same on every frame. This catches a twist about a bone,
+    # which moves no joint.
+    offset = quat.mul(quat.conj(ours_rot), theirs_rot)
+    drift = quat.angle(quat.mul(quat.conj(offset[:1]), offset))
+    assert drift.max() < ROTATION_TOL, f"a joint's rotation drifts {drift.max():.2e} rad from ours"
 
 
 def test_fbx_character_reads_back_and_skins_like_ours(retarget, fbx):
