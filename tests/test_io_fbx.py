@@ -110,9 +110,10 @@ def test_not_a_character_without_skin(tmp_path):
     assert str(p) in str(e.value)
 
 
-def test_fbx_is_not_written(tmp_path):
+def test_fbx_output_needs_the_character(tmp_path):
+    """FBX is written through Blender onto a character (tests/test_blender.py); a bare motion is refused."""
     m = _motion(_write(tmp_path, ascii_fbx()))
-    with pytest.raises(MomaError, match="GLB"):
+    with pytest.raises(MomaError, match="needs the character"):
         save_motion(m, tmp_path / "out.fbx")
     assert not (tmp_path / "out.fbx").exists()
 
