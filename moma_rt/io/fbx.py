@@ -74,7 +74,8 @@ WORKER_TIMEOUT = 600.0  # seconds; a file that takes longer is treated as broken
 
 def _digest(path: str | Path, mode: str, clip: str | int | None = None, fps: float | None = None) -> dict:
     """Run :mod:`moma_rt.io.fbx_scene` on ``path`` and return its plain-data digest of the scene."""
-    if importlib.util.find_spec("ufbx") is None:
+    spec = importlib.util.find_spec("ufbx")
+    if spec is None:
         raise OptionalDependencyError(f"reading FBX needs the ufbx package: {INSTALL_HINT}", path=path)
     if isinstance(clip, np.integer):
         clip = int(clip)
@@ -82,8 +83,8 @@ def _digest(path: str | Path, mode: str, clip: str | int | None = None, fps: flo
         raise ClipNotFoundError(f"a clip is a name or an index, got {clip!r}", path=path)
     if Path(path).exists():
         limits.check_file_size(path, "FBX file")  # before a child process reads it
-    args = [sys.executable, str(WORKER), str(path), mode, json.dumps(clip), "" if fps is None else repr(float(fps)),
-            repr(float(limits.limits().max_frames))]
+    args = [sys.executable, *_child_flags(spec), str(WORKER), str(path), mode, json.dumps(clip),
+            "" if fps is None else repr(float(fps)), repr(float(limits.limits().max_frames)), _ufbx_folder(spec)]
     try:
         proc = subprocess.run(args, capture_output=True, timeout=WORKER_TIMEOUT, check=False)
     except subprocess.TimeoutExpired:
@@ -102,6 +103,19 @@ def _digest(path: str | Path, mode: str, clip: str | int | None = None, fps: flo
         return _arrays(out)
     except (ValueError, TypeError, KeyError) as e:
         raise ParseError(f"the FBX reader gave an inconsistent answer ({e})", path=path) from None
+
+
+def _ufbx_folder(spec) -> str:
+    """The folder to import ufbx from (its package's parent), or "" when the spec does not say."""
+    if spec.submodule_search_locations:
+        return str(Path(list(spec.submodule_search_locations)[0]).parent)
+    return str(Path(spec.origin).parent) if spec.origin else ""
+
+
+def _child_flags(spec) -> list[str]:
+    """``-I -S`` (isolated, no ``site``): the child skips the site-packages' ``.pth`` processing (about a third
+    of its start) and imports ufbx from the folder it is given; plain start when that folder is unknown."""
+    return ["-I", "-S"] if _ufbx_folder(spec) else []
 
 
 def _array(packed) -> np.ndarray:
@@ -131,9 +145,10 @@ def _arrays(d: dict) -> dict:
         skin["bone"] = np.array(skin["bone"], dtype=np.int64)
         skin["bind_to_world"] = _matrices(skin["bind_to_world"])
         skin["geometry_to_bone"] = _matrices(skin["geometry_to_bone"])
-        for key, width in (("vertices", 3), ("weights", 2)):
-            if skin[key] is not None:
-                skin[key] = _array(skin[key]).reshape(-1, width)
+        if skin["weights"] is not None:  # per cluster: vertex indices, weights, count per cluster
+            vertex, weight, counts = skin["weights"]
+            skin["weights"] = (_array(vertex).reshape(-1), _array(weight).reshape(-1),
+                               np.array(counts, dtype=np.int64).reshape(-1))
     if "meshes" in d:
         d["is_lod_group"] = np.array(d["is_lod_group"], dtype=bool)
         d["geometry_to_world"] = _matrices(d["geometry_to_world"])
@@ -437,6 +452,21 @@ def _follow(rig: _Rig, j: int) -> np.ndarray:
     return rig.rest_world[j] @ np.linalg.inv(rig.static_world[rig.joint_ids[j]])
 
 
+def _weight_table(skin: dict, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The clusters' (vertex, weight) lists as per-vertex runs: first row (V,), row count (V,) and the rows
+    (W, 2: cluster, weight), rows grouped by vertex in cluster order."""
+    vertex, weight, counts = skin["weights"]
+    if len(vertex) != len(weight) or counts.sum() != len(vertex) or len(counts) != len(skin["bone"]):
+        raise ParseError(f"skin {skin['name']!r} has inconsistent cluster weights")
+    if len(vertex) and (vertex.min() < 0 or vertex.max() >= nv):
+        raise ParseError(f"skin {skin['name']!r} weights vertices past its mesh's {nv}")
+    cluster = np.repeat(np.arange(len(counts)), counts)
+    order = np.argsort(vertex, kind="stable")
+    count = np.bincount(vertex, minlength=nv)
+    begin = np.cumsum(count) - count
+    return begin, count, np.stack([cluster[order], weight[order]], axis=1)
+
+
 def _skin(skin: dict, positions: np.ndarray, rig: _Rig, joint_of: dict[int, int], geometry_to_world: np.ndarray,
           attach: int | None):
     """Rest-pose vertices (V, 3), joints (V, K) and normalised weights (V, K) of one skinned mesh.
@@ -450,11 +480,8 @@ def _skin(skin: dict, positions: np.ndarray, rig: _Rig, joint_of: dict[int, int]
     bind = np.broadcast_to(np.eye(4), (n_clusters, 4, 4)).copy()
     if np.any(valid):
         bind[valid] = rig.rest_world[cluster_joint[valid]] @ skin["geometry_to_bone"][valid]
-    sv, table = skin["vertices"], skin["weights"]
     nv = len(positions)
-    if len(sv) != nv:
-        raise ParseError(f"skin {skin['name']!r} has {len(sv)} vertices but its mesh has {nv}")
-    begin, count = sv[:, 0].astype(np.int64), sv[:, 1].astype(np.int64)
+    begin, count, table = _weight_table(skin, nv)
     k = max(int(count.max(initial=0)), 1)
     slot = begin[:, None] + np.arange(k)
     inside = np.arange(k) < count[:, None]

@@ -8,7 +8,7 @@ reports as a :class:`~moma_rt.errors.ParseError` naming the file. This file impo
 numpy, so the child starts fast: arrays travel as ``(bytes, format, shape)`` from the bindings' buffers,
 matrices as 12 floats (four columns), and the parent turns them into numpy (:func:`moma_rt.io.fbx._array`).
 
-    python fbx_scene.py FILE clips|motion|character [CLIP_JSON] [FPS]
+    python [-I -S] fbx_scene.py FILE clips|motion|character [CLIP_JSON] [FPS] [MAX_FRAMES] [UFBX_FOLDER]
 """
 
 from __future__ import annotations
@@ -33,23 +33,50 @@ def _items(lst) -> list:
 
 
 def _matrix(m) -> tuple:
-    """An affine ufbx matrix as 12 floats, column after column."""
-    return tuple(float(x) for column in m for x in column)
+    """An affine ufbx matrix (a named tuple of four Vec3 columns) as 12 floats, column after column."""
+    c0, c1, c2, c3 = m
+    return (*c0, *c1, *c2, *c3)
 
 
 def _buffer(lst) -> tuple:
     """A bindings' list (vertices, indices, skin weights) as (bytes, struct format, shape): straight from its
-    buffer where it has one, else row by row (lists of tuples such as skin vertices)."""
+    buffer where it has one, else as int64 for a list of integers (``Uint32List`` has no buffer), else row
+    by row (lists of tuples)."""
     _keep(lst)
     try:
         view = memoryview(lst)
     except TypeError:
+        try:
+            ints = array("q", lst)  # a C loop over the list's integers
+        except TypeError:
+            pass
+        else:
+            return ints.tobytes(), "q", (len(ints),)
         rows = list(lst)
         if rows and isinstance(rows[0], (int, float)):
             return array("d", rows).tobytes(), "d", (len(rows),)
         flat = array("d", (float(x) for r in rows for x in r))
         return flat.tobytes(), "d", (len(rows), len(rows[0]) if rows else 0)
     return bytes(view), view.format, tuple(view.shape)
+
+
+def _cluster_weights(clusters: list) -> tuple:
+    """Every cluster's (vertex, weight) pairs, concatenated: vertex indices (int64), weights (float64) and the
+    count per cluster. From the clusters' own lists (weights have a buffer), not the deformer's per-vertex
+    tables, which the bindings hand out one tuple at a time (5x slower on a 23k-vertex mesh)."""
+    vertices, weights, counts = array("q"), array("d"), []
+    for c in clusters:
+        v = array("q", _keep(c.vertices))
+        w = memoryview(_keep(c.weights))
+        if w.format == "d":
+            weights.frombytes(w.cast("B"))
+        else:
+            weights.extend(float(x) for x in w.tolist())
+        vertices.extend(v)
+        counts.append(len(v))
+    if len(vertices) != len(weights):
+        raise ValueError("skin cluster vertex and weight counts differ")
+    return ((vertices.tobytes(), "q", (len(vertices),)), (weights.tobytes(), "d", (len(weights),)), counts)
 
 
 def _load(ufbx, path: str, geometry: bool, animation: bool):
@@ -111,8 +138,7 @@ def digest(path: str, mode: str, clip=None, fps: float | None = None, max_frames
             "bone": [-1 if b is None else int(b.typed_id) for b in bones],
             "bind_to_world": [_matrix(c.bind_to_world) for c in clusters],
             "geometry_to_bone": [_matrix(c.geometry_to_bone) for c in clusters],
-            "vertices": _buffer(d.vertices) if k in used else None,
-            "weights": _buffer(d.weights) if k in used else None,
+            "weights": _cluster_weights(clusters) if k in used else None,
         })
     out["skins"] = skins
     if geometry:
@@ -192,6 +218,8 @@ def main() -> None:
     clip = json.loads(sys.argv[3]) if len(sys.argv) > 3 else None
     fps = float(sys.argv[4]) if len(sys.argv) > 4 and sys.argv[4] else None
     max_frames = int(float(sys.argv[5])) if len(sys.argv) > 5 else 200_000
+    if len(sys.argv) > 6 and sys.argv[6]:  # started with -I -S: ufbx's folder, after the standard library
+        sys.path.append(sys.argv[6])
     try:
         import ufbx  # noqa: F401
     except ImportError:
