@@ -5,7 +5,8 @@ process (a take listing of a tiny file) beside them.
     python benchmarks/bench_fbx.py [--quick] [--repeats 5]
 
 Prints the machine's numpy float32 matmul GFLOP/s and the load average, so numbers from different machines
-and moments can be compared. Goal (issue 10): a 3 MB skinned file loads in <= 0.5 s.
+and moments can be compared, and beside the wall times the CPU seconds of each load (this process plus the
+ufbx child), which a busy machine inflates far less than wall time. Goal (issue 10): a 3 MB skinned file loads in <= 0.5 s.
 """
 
 from __future__ import annotations
@@ -33,13 +34,24 @@ def load() -> str:
     return f"load average {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} cores"
 
 
-def timed(fn, repeats: int) -> tuple[float, float]:
-    times = []
+def cpu_seconds() -> float:
+    """CPU time (user + system) of this process and its finished children (the ufbx child process)."""
+    import resource
+    c = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + c.ru_utime + c.ru_stime
+
+
+def timed(fn, repeats: int) -> tuple[float, float, float]:
+    """Median and best wall seconds, and median CPU seconds (parent + child: what a load costs when no
+    other process competes for the cores; on a busy machine wall time is mostly waiting)."""
+    times, cpus = [], []
     for _ in range(repeats):
+        c = cpu_seconds()
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
-    return statistics.median(times), min(times)
+        cpus.append(cpu_seconds() - c)
+    return statistics.median(times), min(times), statistics.median(cpus)
 
 
 def main() -> None:
@@ -66,11 +78,11 @@ def main() -> None:
             ("amy_wave.fbx (0.9 MB) as motion, 285 frames x 65 joints", lambda: load_motion(fbx / "amy_wave.fbx")),
         ]
         print(f"numpy float32 matmul: {matmul_gflops():.1f} GFLOP/s; {load()}")
-        print(f"{'what':<62} {'median s':>9} {'min s':>7}")
+        print(f"{'what':<62} {'median s':>9} {'min s':>7} {'CPU s':>6}")
         for label, fn in rows:
             fn()  # warm the page cache
-            med, best = timed(fn, repeats)
-            print(f"{label:<62} {med:9.3f} {best:7.3f}")
+            med, best, cpu = timed(fn, repeats)
+            print(f"{label:<62} {med:9.3f} {best:7.3f} {cpu:6.3f}")
         print(load())
 
 
