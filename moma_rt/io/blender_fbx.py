@@ -6,8 +6,9 @@ It imports only ``bpy`` and the standard library (it runs in Blender's Python, o
     python blender_fbx.py IN.glb OUT.fbx RESULT.json OPTIONS_JSON
     blender -b --factory-startup --python-exit-code 1 --python blender_fbx.py -- IN.glb OUT.fbx RESULT.json OPTIONS
 
-Steps: an empty scene at the clip's frame rate; ``import_scene.gltf`` (Blender's own bone orientation, so
-the FBX's bones point at their children as Maya/Unreal rigs do); the armature keeps the action of the GLB's
+Steps: an empty scene at the clip's frame rate; ``import_scene.gltf`` with its defaults (read back by
+moma-rt's FBX reader, the joints keep the GLB's world orientations: 9e-6 rad on the Mixamo Soldier and the
+generated demo character, tests/test_blender.py); the armature keeps the action of the GLB's
 first animation (the one moma-rt wrote; the file's other clips are not exported) and is renamed ``Armature`` (Unreal then drops that node instead of
 adding a root bone); the scene (hence the take) is named after the clip and its frame range is the
 action's; ``export_scene.fbx`` with the options in
