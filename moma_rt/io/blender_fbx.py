@@ -8,11 +8,11 @@ It imports only ``bpy`` and the standard library (it runs in Blender's Python, o
 
 Steps: an empty scene at the clip's frame rate; ``import_scene.gltf`` with its defaults (read back by
 moma-rt's FBX reader, the joints keep the GLB's world orientations: 9e-6 rad on the Mixamo Soldier and the
-generated demo character, tests/test_blender.py); the armature keeps the action of the GLB's
-first animation (the one moma-rt wrote; the file's other clips are not exported) and is renamed ``Armature`` (Unreal then drops that node instead of
-adding a root bone); the scene (hence the take) is named after the clip and its frame range is the
-action's; ``export_scene.fbx`` with the options in
-:data:`EXPORT`. RESULT.json gets what was exported (bones, meshes, frames, take), for the caller's checks.
+generated demo character, tests/test_blender.py); the armature keeps the action of the GLB's first animation
+(the one moma-rt wrote; the file's other clips are not exported) and is renamed ``Armature`` (Unreal then
+drops that node instead of adding a root bone); the scene (hence the take) is named after the clip and its
+frame range is the action's; ``export_scene.fbx`` with the options in :data:`EXPORT`. RESULT.json gets what
+was exported (bones, meshes, frames, take), for the caller's checks.
 """
 
 from __future__ import annotations
