@@ -215,7 +215,7 @@ def test_usage_errors_exit_2(argv, words, capsys):
     (["--shard", "3/3"], "0 <= I < N"), (["--shard", "1/0"], "0 <= I < N"), (["--shard", "a/b"], "I/N"),
     (["--shard", "1"], "I/N"), (["--lambda", "1.5"], "lambda must lie in (0, 1)"),
     (["--lambda", "0"], "lambda must lie in (0, 1)"), (["--lambda", "abc"], "--lambda"),
-    (["--format", "fbx"], "--format"), (["--jobs", "two"], "--jobs"),
+    (["--format", "usd"], "--format"), (["--jobs", "two"], "--jobs"),
 ])
 def test_bad_options_exit_2(argv, words, capsys):
     with pytest.raises(SystemExit) as stop:
