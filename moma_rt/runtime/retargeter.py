@@ -41,7 +41,8 @@ class RetargetResult:
     report: dict = field(default_factory=dict)
 
     def save(self, path: str | Path) -> Path:
-        """Write as BVH, GLB (the clip baked onto the target character) or NPZ, by extension; atomic."""
+        """Write as BVH, GLB (the clip baked onto the target character), FBX (that GLB through Blender) or NPZ,
+        by extension; atomic."""
         return save_motion(self.motion, path, character=self.character)
 
 
