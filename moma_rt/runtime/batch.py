@@ -69,6 +69,13 @@ def entry_of(outcome: Outcome) -> dict:
     return {"source": label, "error": f"internal error: {outcome.error}", "traceback": outcome.traceback}
 
 
+def _check_blender(settings_list) -> None:
+    """FBX output needs Blender: without one, say so before any work (and before making --out)."""
+    if any(st.format == "fbx" for st in settings_list):
+        from ..io.blender import find_blender
+        find_blender()
+
+
 def run_batch(sources: list[str], settings: BatchSettings, shard: tuple[int, int] = (0, 1),
               progress: bool = True, work: Callable[[Job], dict] = run_job, *, manifest: str | None = None,
               engine: str = "local", address: str | None = None, workers: int | None = None) -> BatchReport:
@@ -90,12 +97,14 @@ def run_batch(sources: list[str], settings: BatchSettings, shard: tuple[int, int
         import_ray()  # a missing extra is said before any work
     t0 = time.time()
     if manifest is None:
+        _check_blender([settings])
         check_writable_folder(settings.out)  # before any work: not after an hour of compute
         plan = plan_batch(sources, settings, shard, dependencies(settings), settings_fingerprint(settings))
     else:
         requests = read_manifest(manifest, settings)
         if sources:
             requests.insert(0, Request(tuple(sources), settings))
+        _check_blender([r.settings for r in requests])
         for out in dict.fromkeys(r.settings.out for r in requests):
             check_writable_folder(out)
         plan = plan_requests(requests, shard, dependencies, force=settings.force)

@@ -32,7 +32,7 @@ from ..io import list_clips
 from ..version import __version__
 
 MOTION_SUFFIXES = (".bvh", ".npz", ".glb", ".gltf", ".fbx", ".txt", ".json")
-FORMATS = ("bvh", "glb", "npz")
+FORMATS = ("bvh", "glb", "npz", "fbx")  # fbx: through Blender (moma_rt.io.blender)
 
 
 @dataclass
