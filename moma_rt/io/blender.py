@@ -183,7 +183,7 @@ def write_fbx(character, motion, path: str | Path, clip_name: str | None = None,
         OptionalDependencyError: no Blender found (checked before any work).
         InvalidDataError: the motion does not fit the character. BlenderError: Blender failed.
     """
-    from .gltf import write_glb
+    from .gltf_write import write_glb
 
     path = Path(path)
     blender = find_blender()
