@@ -236,7 +236,7 @@ def test_a_manifest_clip_and_collisions(tmp_path):
     ('["a list"]', "must be a JSON object"),
     ('{"target": "t.bvh"}', "'source' is missing"),
     ('{"source": "a.bvh", "speed": 2}', "unknown key(s) 'speed'"),
-    ('{"source": "a.bvh", "format": "fbx"}', "'format' must be one of"),
+    ('{"source": "a.bvh", "format": "usd"}', "'format' must be one of"),
     ('{"source": "a.bvh", "options": {"lambda": 1.5}}', "'lambda' must be a number in (0, 1)"),
     ('{"source": "a.bvh", "options": {"optimize": "no"}}', "'optimize' must be true or false"),
     ('{"source": "a.bvh", "options": {"method": "magic"}}', "'method' must be one of"),

@@ -272,8 +272,8 @@ def test_quick_run_numbers_are_finite_and_complete(quick_run):
     # Both forms of Table 4, each with every heuristic beside MoMa (interpolation only where frames help).
     p2_methods = {f: {r["method"] for r in res["p2"]["rows"] if r["form"] == f} for f in protocols.P2_FORMS}
     heuristics = {"Rest-pose fill", "Mean-pose fill", "Nearest-parent fill", "MoMa's input (heuristic fill)"}
-    moma = {"MoMa (keep observed)", "MoMa (network output)"}
-    assert p2_methods["per-frame"] == heuristics | moma | {"Temporal interpolation"}
+    moma = {"MoMa", "MoMa (network output)"}
+    assert p2_methods["per-frame"] == heuristics | moma | {"Temporal interpolation", "MoMa (network on the gaps)"}
     assert p2_methods["whole-clip"] == heuristics | moma
     assert {r["method"] for r in res["p1"]["rows"]} == {"Copy (missing at rest)", "Nearest-parent fill", "Mean-pose fill",
                                                        "MoMa's input (heuristic fill)", "MoMa", "MoMa (network output)"}

@@ -65,6 +65,9 @@ def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
                     masked[:, drop] = True
                 observed = rig.present[None] & ~masked
                 net_observed = observed if form == "per-frame" else observed[0]
+                # What the runtime serves (observed slots kept, per-frame gaps interpolated), the network's
+                # own correction of those gaps, and its raw output on every slot.
+                served = predict_slot_rotations(session, rot, net_observed, static, batch_size=ctx.batch_size)
                 net = predict_slot_rotations(session, rot, net_observed, static, keep_observed=False,
                                              batch_size=ctx.batch_size)
                 fills = {"Rest-pose fill": rest_pose_fill(rot, masked, slots),
@@ -73,7 +76,10 @@ def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
                 if form == "per-frame":
                     fills["Temporal interpolation"] = temporal_fill(rot, masked, hips)
                 fills["MoMa's input (heuristic fill)"] = model_input_fill(rot, masked, slots, mean_local, hips)
-                fills["MoMa (keep observed)"] = np.where(observed[..., None], rot, net)
+                fills["MoMa"] = served
+                if form == "per-frame":
+                    fills["MoMa (network on the gaps)"] = predict_slot_rotations(
+                        session, rot, net_observed, static, batch_size=ctx.batch_size, gaps="network")
                 fills["MoMa (network output)"] = net
                 for method, r in fills.items():
                     p = joint_positions(rig.to_motion(r, hips_pos, clip.fps))
