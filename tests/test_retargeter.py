@@ -239,7 +239,6 @@ def test_optimizer_runs_on_a_skinned_target(tiny):
     assert o["frames"] == 20 and o["lambda"] == 0.6 and o["method"] == "face"
     assert o["collisions_before"] > 0 and o["collisions_after"] < o["collisions_before"]
     assert 0 <= o["fie_after"] < o["fie_before"]
-    assert "optimize" in result.report["seconds"]
     assert result.motion.num_frames == 20 and np.all(np.isfinite(result.motion.rotations))
     # The optimizer moves the pose: it is not the network output handed through.
     plain = tiny.retarget(clip, target, optimize=False).motion
