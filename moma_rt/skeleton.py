@@ -15,34 +15,12 @@ import numpy as np
 
 from . import quat
 from .errors import InvalidDataError
-from .vectors import cross
 
 
-# Hierarchies with more levels than this take the lean level loop (:meth:`Skeleton._fk_deep`); every real
-# rig is far shallower and keeps the general one.
+# Hierarchies with more levels than this take pointer jumping (:meth:`Skeleton._fk_deep`); every real rig
+# is far shallower and keeps the level loop.
 DEEP_LEVELS = 64
 _FOOT = re.compile(r"toe|foot|ankle", re.IGNORECASE)
-
-
-def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """:func:`quat.mul` with the same formula, without its per-call overhead (for the deep FK loop)."""
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
-
-
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """:func:`quat.rotate`, lean like :func:`_mul`."""
-    u = q[..., 1:]
-    t = 2.0 * cross(u, v)
-    return v + q[..., :1] * t + cross(u, t)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -275,7 +253,7 @@ class Skeleton:
         while pending.size:
             a = ancestor[pending]
             ra = rot[a]
-            rot[pending], pos[pending] = _mul(ra, rot[pending]), pos[a] + _rotate(ra, pos[pending])
+            rot[pending], pos[pending] = quat.mul(ra, rot[pending]), pos[a] + quat.rotate(ra, pos[pending])
             ancestor[pending] = ancestor[a]
             pending = pending[ancestor[pending] >= 0]
         return np.moveaxis(rot, 0, -2), np.moveaxis(pos, 0, -2)
