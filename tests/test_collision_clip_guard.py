@@ -99,3 +99,30 @@ def test_increments_are_smoothed_on_key_frames_and_interpolated_between():
     full = frame_increments(keys, solved[:keys.shape[0]], 37)
     assert np.array_equal(full[keys], solved[:keys.shape[0]])
     assert full.shape == (37, 2, 3)
+
+
+def _hump(t, a):
+    """Frame 0 is worse than its input at every scale; every frame is worse at every scale strictly between
+    0 and 1 (the limb passes through another part on its way out) and better at 1."""
+    if t == 0:
+        return 9 if a > 0 else 5
+    return 9 if 1e-9 < a < 1.0 - 1e-9 else 1
+
+
+def _run_breaks(breaks, half_width=2, nt=12):
+    inc = np.ones((nt, 1, 3))
+    inputs = np.full(nt, 5)
+    solver = _Solver(_hump, inputs, inc)
+    delta, kept, count, _ = ClipGuard(solver, inc, half_width, breaks=breaks).run()
+    return np.linalg.norm(delta.reshape(nt, -1), axis=1) / np.linalg.norm(inc.reshape(nt, -1), axis=1), kept, count
+
+
+def test_a_ramp_that_cannot_pass_is_cut_instead_of_giving_the_clip_back():
+    # Without cuts, each frame the ramp gives back forces its neighbour down: the whole clip comes back.
+    scale, kept, _ = _run_breaks(False)
+    assert np.all(kept == KEPT_INPUT)
+    # With them, frame 0 takes at most its ramp's width (2 frames) with it; the rest keep their correction.
+    scale, kept, count = _run_breaks(True)
+    assert np.all(kept[:3] == KEPT_INPUT) and np.all(scale[:3] == 0.0)
+    assert np.all(kept[3:] == KEPT_SOLVED) and np.allclose(scale[3:], 1.0)
+    assert np.all(count[3:] <= 5)

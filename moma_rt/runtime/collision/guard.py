@@ -16,6 +16,15 @@ Once every key frame is solved, each output frame ``t`` gets ``a_t * C_t``:
 
 So no output frame has more penalised pairs than its input frame, as before, and a frame that cannot keep all of
 its correction takes its neighbours down with it over a ramp instead of standing out.
+
+A ramp can only go down as far as its frames pass. Where a correction is worse than the input at every scale
+between 0 and 1 (the limb passes through another part on its way out, as on the Wizard's robe), lowering the
+ramp's frames to the next level gives them back as the input, which takes *their* neighbours down, and so
+on: one frame that had to be given back could return the whole clip unchanged. With ``breaks`` (the
+default), a frame that passes at its own admissible scale is never given back only because of a neighbour's
+ramp farther than ``fallback_frames`` from a frame given back on its own account (the ramp's promised width):
+the curve is cut between it and that neighbour instead (a step, the one place the motion changes at once),
+and each piece is made smooth on its own.
 """
 
 from __future__ import annotations
@@ -28,7 +37,7 @@ from .report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED
 
 # The scales a frame's correction is tried at, largest first; 0 (the input) always passes.
 SCALE_LEVELS = (1.0, 0.75, 0.5, 0.25)
-MAX_ROUNDS = 8
+MAX_ROUNDS = 16  # each round lowers a frame a level or cuts the curve beside it
 _SAME = 1e-9
 
 
@@ -59,12 +68,16 @@ def _envelope(a: np.ndarray, slope: float) -> np.ndarray:
     return np.minimum(left, right)
 
 
-def smooth_scales(admissible: np.ndarray, half_width: int) -> np.ndarray:
+def smooth_scales(admissible: np.ndarray, half_width: int, cuts: np.ndarray | None = None) -> np.ndarray:
     """Scales that change smoothly over time and never exceed ``admissible``: its lower envelope with slope
     ``1 / (half_width + 1)`` per frame, its corners rounded by a Gaussian of ``half_width / 2`` frames, capped
-    by ``admissible`` and brought back under the slope. (T,) -> (T,)"""
+    by ``admissible`` and brought back under the slope. ``cuts`` (T - 1,) bool: the curve may step between
+    frames t and t + 1 where ``cuts[t]``; each piece between cuts is made smooth on its own. (T,) -> (T,)"""
     if half_width <= 0 or admissible.shape[0] < 2:
         return admissible.copy()
+    if cuts is not None and np.any(cuts):
+        edges = np.concatenate([[0], np.flatnonzero(cuts) + 1, [admissible.shape[0]]])
+        return np.concatenate([smooth_scales(admissible[a:b], half_width) for a, b in zip(edges[:-1], edges[1:])])
     slope = 1.0 / (half_width + 1)
     soft = gaussian_filter1d(_envelope(admissible, slope), half_width / 2.0, mode="nearest", truncate=3.0)
     return _envelope(np.minimum(soft, admissible), slope)
@@ -77,12 +90,14 @@ class ClipGuard:
         solver: the :class:`~.window.WindowSolver` after :meth:`run` (its counter, input counts, detections).
         increments: every frame's correction ``C_t`` at scale 1. (T, n, 3)
         half_width: the scale curve's ramp, in frames (0: each frame its own admissible scale).
+        breaks: cut the curve instead of giving a frame back for a neighbour's ramp (module docstring).
     """
 
-    def __init__(self, solver, increments: np.ndarray, half_width: int) -> None:
+    def __init__(self, solver, increments: np.ndarray, half_width: int, breaks: bool = True) -> None:
         self.solver = solver
         self.increments = increments
         self.half_width = int(half_width)
+        self.breaks = bool(breaks)
         nt = increments.shape[0]
         self.passed: list[dict[float, tuple[int, float]]] = [{} for _ in range(nt)]
         self.failed: list[set[float]] = [set() for _ in range(nt)]
@@ -112,21 +127,40 @@ class ClipGuard:
                 return a
         return 0.0
 
+    @staticmethod
+    def _cut_towards_lower(t: int, scale: np.ndarray, cuts: np.ndarray) -> bool:
+        """Cut the curve between frame ``t`` and each neighbour below it (the ramp's side); False if none."""
+        cut = False
+        if t > 0 and scale[t - 1] < scale[t] and not cuts[t - 1]:
+            cuts[t - 1] = cut = True
+        if t + 1 < scale.shape[0] and scale[t + 1] < scale[t] and not cuts[t]:
+            cuts[t] = cut = True
+        return cut
+
     def run(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """-> every frame's increments (T, n, 3), kept code (T,), penalised pairs (T,) and FIE (T,); frames
         given back as the input get counts 0 here (the caller fills in the input's)."""
         nt = self.increments.shape[0]
         top = np.array([self.admissible(t) for t in range(nt)])
-        scale = smooth_scales(top, self.half_width)
+        cuts = np.zeros(max(nt - 1, 0), dtype=bool)
+        # Frames a cut may protect: those farther than the ramp's width from every frame given back on its own.
+        own = np.flatnonzero(top == 0.0)
+        far = (np.min(np.abs(np.arange(nt)[:, None] - own[None]), axis=1) > self.half_width if own.size
+               else np.ones(nt, dtype=bool))
+        scale = smooth_scales(top, self.half_width, cuts)
         for _ in range(MAX_ROUNDS):
             lowered = False
             for t in np.flatnonzero(scale > 0).tolist():
-                if not self.check(t, float(scale[t])):
-                    top[t] = self.admissible(t, below=float(scale[t]))
-                    lowered = True
+                if self.check(t, float(scale[t])):
+                    continue
+                lower = self.admissible(t, below=float(scale[t]))
+                lowered = True
+                if lower == 0.0 and far[t] and self.breaks and self._cut_towards_lower(t, scale, cuts):
+                    continue
+                top[t] = lower
             if not lowered:
                 break
-            scale = smooth_scales(top, self.half_width)
+            scale = smooth_scales(top, self.half_width, cuts)
         kept = np.full(nt, KEPT_INPUT, dtype=np.int64)
         count = np.zeros(nt, dtype=np.int64)
         fie = np.zeros(nt)

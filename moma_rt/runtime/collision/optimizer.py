@@ -174,7 +174,7 @@ def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
     increments = frame_increments(solver.keys, key_inc, nt)
     step = int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
     half_width = int(round(settings.fallback_frames * step))
-    return ClipGuard(solver, increments, half_width).run()
+    return ClipGuard(solver, increments, half_width, breaks=settings.ramp_breaks).run()
 
 
 def window_objective_at(motion: Motion, character: Character, first: int, length: int = 1, *,

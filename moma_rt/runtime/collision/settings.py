@@ -45,6 +45,9 @@ class OptimizerSettings:
             increments before the guard (0 turns it off).
         fallback_frames: where the guard must scale a frame's correction down, its neighbours within this
             many key frames are scaled down with it, over a smooth ramp (0: each frame on its own).
+        ramp_breaks: where a ramp would give a frame back as the input only because of its neighbour (its
+            correction is worse than the input at every scale in between), cut the ramp there instead: a
+            step in the motion, rather than a clip given back whole (``guard.py``).
         temporal: False solves every key frame on its own (``window`` 1, no overlap, no Gaussian), warm
             started from the frame before; the velocity and acceleration terms then tie it to the two frames
             committed before it only (causal), and the guard scales each frame on its own (no
@@ -72,6 +75,7 @@ class OptimizerSettings:
     freeze_planted_legs: bool = True
     smooth_frames: float = 2.0
     fallback_frames: float = 2.0
+    ramp_breaks: bool = True
     temporal: bool = True
     measure: bool = True
 
