@@ -69,11 +69,11 @@ class OptimizerSettings:
     overlap: int = 2
     solve_fps: float = 30.0
     velocity_weight: float = 2.0
-    acceleration_weight: float = 20.0
+    acceleration_weight: float = 40.0  # round 6: 20 -> 40 (docs/collision.md)
     foot_weight: float = 50.0
     contact_height: float = 0.03
     freeze_planted_legs: bool = True
-    smooth_frames: float = 2.0
+    smooth_frames: float = 3.0  # round 6: 2 -> 3
     fallback_frames: float = 2.0
     ramp_breaks: bool = True
     temporal: bool = True
