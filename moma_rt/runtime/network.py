@@ -20,8 +20,9 @@ from .session import ModelSession
 
 FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
 # Each frame's prediction is made with little regard for the next window's, so predicted joints shake
-# (jitter 3.2x the source's on P1). A Gaussian of one frame brings it to about 1x at an equal or lower MSE.
-SMOOTH_FRAMES = 1.0
+# (jitter 3.2x the source's on P1 with model v1). One frame was enough for v1; model v2 still shook at
+# 1.2-1.5x on P1 with it, and two frames bring every P1 pattern to 0.94-1.04x at the same error (docs/model.md).
+SMOOTH_FRAMES = 2.0
 
 
 def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, observed: np.ndarray,
@@ -114,7 +115,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         if halo:
             lead = len(before)
             raw = np.concatenate([before, acc[a:min(b + halo, t)]])
-            before = acc[max(a, b - halo):b].copy()
+            # The last `halo` raw frames before the next block (they may span several blocks).
+            before = raw[:lead + b - a][-halo:].copy()
             pred = smooth_over_time(raw, smooth_frames)[lead:lead + b - a]
         else:
             pred = quat.normalize(acc[sl])
