@@ -37,7 +37,8 @@ CLASSES = ("isomorphic", "homeomorphic", "non-homeomorphic")
 DEFAULT_PLAN = {
     # P1: clips rich in joints (fingers) whose poorer copies are retargeted back onto their own rig.
     "p1_clips": ["characters/mixamo/Xbot.glb#run", "characters/mixamo/Xbot.glb#agree",
-                 "characters/mixamo/Soldier.glb#Walk", "characters/mixamo/Ybot.glb#talk"],
+                 "characters/mixamo/Soldier.glb#Walk", "characters/mixamo/Ybot.glb#talk",
+                 "fbx/amy_walk.fbx"],  # an FBX rig with fingers (65 joints), held out since stop 11
     # P2: the whole held-out split's real clips (patterns as the split writes them).
     "p2_clips": None,
     # P3: sources, each retargeted onto every P3 target; the targets are the held-out skinned characters.

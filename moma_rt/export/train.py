@@ -131,7 +131,8 @@ def prepare_dataset(cfg: TrainConfig, data: Path, cache_dir: Path, log) -> Datas
     # The cache is derived data: key it on everything that shapes it, the slot set and canonicalisation
     # code included, so a change there cannot feed a stale cache to training.
     from .. import canonical, features, mapping, slots as slots_module
-    sources = [Path(m.__file__).read_bytes() for m in (canonical, features, slots_module)]
+    from . import data as data_module  # its list of clip sources
+    sources = [Path(m.__file__).read_bytes() for m in (canonical, features, slots_module, data_module)]
     sources += [f.read_bytes() for f in sorted(Path(mapping.__file__).parent.glob("*.py"))]
     sources.append(slots_module.SLOTS_FILE.read_bytes())
     key = hashlib.sha1(json.dumps([split.to_dict(), cfg.fps, cfg.limit_per_group], sort_keys=True).encode()
