@@ -80,6 +80,7 @@ CLIP_SOURCES = (
     ("deepmimic", "motions/deepmimic/motions/*.txt"),
     ("gltf", "characters/*/*.glb"),
     ("gltf", "characters/*/*.gltf"),
+    ("fbx", "fbx/*.fbx"),
 )
 # Rigs that are characters (training targets and sources) without a mesh: one clip each stands for its
 # skeleton, since Bandai-style zero poses need a motion for their canonical T-pose.
@@ -93,7 +94,8 @@ SKELETON_CHARACTERS = (
     "motions/deepmimic/motions/dog3d_trot.txt",
 )
 # glTF files that are not characters to learn from (a 2-joint unit-test asset; a bind-pose-only file).
-EXCLUDED = ("characters/khronos/SimpleSkin.gltf",)
+# FBX files without a motion to learn from: a 2-frame T-pose, and a file that holds no animation.
+EXCLUDED = ("characters/khronos/SimpleSkin.gltf", "fbx/mixamo_tpose.fbx", "fbx/mixamo_model_skeleton_fbx2013.fbx")
 STATIC_CLIPS = ("characters/mixamo/Mannequin.glb#*",)
 
 

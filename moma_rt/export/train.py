@@ -49,8 +49,9 @@ class TrainConfig:
     validation_batches: int = 8
     seed: int = 0
     threads: int = 2
-    group_weights: dict = field(default_factory=lambda: {"bandai": 0.45, "gltf": 0.25, "reactidle": 0.1,
-                                                         "deepmimic": 0.12, "creatures": 0.05, "cmu": 0.03})
+    group_weights: dict = field(default_factory=lambda: {"bandai": 0.42, "gltf": 0.25, "reactidle": 0.1,
+                                                         "deepmimic": 0.12, "creatures": 0.05, "cmu": 0.03,
+                                                         "fbx": 0.06})
     limit_per_group: int | None = None
     split: str | None = None  # a split file; None: models/split_v1.json
     # "steps": the learning rate follows the step count only, so a run gives the same model whatever
