@@ -83,6 +83,17 @@ def smooth_scales(admissible: np.ndarray, half_width: int, cuts: np.ndarray | No
     return _envelope(np.minimum(soft, admissible), slope)
 
 
+def _distance_to(frames: np.ndarray, nt: int) -> np.ndarray:
+    """Each frame's distance to the nearest of the sorted ``frames`` (inf when there are none). (nt,)"""
+    if frames.size == 0:
+        return np.full(nt, np.inf)
+    t = np.arange(nt)
+    i = np.searchsorted(frames, t)
+    after = np.abs(frames[np.minimum(i, frames.size - 1)] - t)
+    before = np.abs(t - frames[np.maximum(i - 1, 0)])
+    return np.minimum(after, before).astype(float)
+
+
 class ClipGuard:
     """Chooses every frame's scale (see the module docstring) and counts the frames as returned.
 
@@ -144,9 +155,7 @@ class ClipGuard:
         top = np.array([self.admissible(t) for t in range(nt)])
         cuts = np.zeros(max(nt - 1, 0), dtype=bool)
         # Frames a cut may protect: those farther than the ramp's width from every frame given back on its own.
-        own = np.flatnonzero(top == 0.0)
-        far = (np.min(np.abs(np.arange(nt)[:, None] - own[None]), axis=1) > self.half_width if own.size
-               else np.ones(nt, dtype=bool))
+        far = _distance_to(np.flatnonzero(top == 0.0), nt) > self.half_width
         scale = smooth_scales(top, self.half_width, cuts)
         for _ in range(MAX_ROUNDS):
             lowered = False
