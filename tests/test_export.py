@@ -195,3 +195,72 @@ def test_served_loss_ignores_the_output_on_observed_slots():
     assert float(a) < float(raw)  # observed slots are exact once served
     moved = torch.where(mask.unsqueeze(-1) > 0, pred, pred.roll(1, dims=1))  # differs where unobserved
     assert not torch.allclose(losses(served(moved, batch), batch, 0.5)["total"], a)
+
+
+def test_attention_heads_match_the_reshaped_layout():
+    """Heads sliced off the last axis give the numbers of the usual (3, heads, d/heads) reshape and
+    permute, so checkpoints written before the slicing load unchanged."""
+    import math
+    from moma_rt.export.model import Attention
+    torch.manual_seed(0)
+    att = Attention(24, 3, 0.0).eval()
+    x = torch.randn(5, 7, 24)
+    n, length, d = x.shape
+    qkv = att.qkv(x).reshape(n, length, 3, 3, d // 3).permute(2, 0, 3, 1, 4)
+    w = torch.softmax(qkv[0] @ qkv[1].transpose(-1, -2) / math.sqrt(d // 3), dim=-1)
+    ref = att.out((w @ qkv[2]).transpose(1, 2).reshape(n, length, d))
+    torch.testing.assert_close(att(x), ref, atol=1e-6, rtol=0)
+
+
+def test_served_gaps_loss_scores_only_slots_absent_from_the_whole_window():
+    """loss_on="served_gaps": a slot observed in some frame of the window is served as its input (the
+    temporal interpolation) in every frame, so the network's output there cannot change the loss; a slot
+    absent from every frame still counts."""
+    from moma_rt.export.train import losses, served_output
+    q, _, _ = _inputs(b=2, w=6, s=62, seed=5)
+    b, w, s = q.shape[:3]
+    mask = torch.ones(b, w, s)
+    mask[:, 2:4, 10] = 0.0   # a per-frame gap of slot 10
+    mask[:, :, 20] = 0.0     # slot 20 absent from the whole window
+    j = 30
+    batch = {"rotations": q, "source_mask": mask, "truth": q.clone(),
+             "bones": torch.full((b, j, 3), 0.1), "bone_slot": torch.arange(j).expand(b, j).clone(),
+             "path": torch.tril(torch.ones(j, j)).expand(b, j, j).clone(),
+             "joint_weight": torch.ones(b, j), "slot_weight": torch.ones(b, s)}
+    pred = q.clone()
+    gap = pred.clone()
+    gap[:, 2:4, 10] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    absent = pred.clone()
+    absent[:, :, 20] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    score = {k: float(losses(served_output(p, batch, "served_gaps"), batch, 0.5)["total"])
+             for k, p in (("exact", pred), ("gap", gap), ("absent", absent))}
+    assert score["exact"] == pytest.approx(0.0, abs=1e-6)
+    assert score["gap"] == pytest.approx(score["exact"], abs=1e-7)
+    assert score["absent"] > 1e-3
+    # The "served" loss does score the per-frame gap.
+    assert float(losses(served_output(gap, batch, "served"), batch, 0.5)["total"]) > 1e-4
+
+
+def test_a_fine_tune_starts_from_the_given_weights(tiny_run, data, tmp_path):
+    """init_from: the run starts from another checkpoint's weights and fill; its step-0 validation is the
+    starting model's, and a checkpoint of another model size is refused."""
+    from moma_rt.export.train import TrainConfig, train
+    import shutil
+    cached, ckpt = tiny_run
+    out = tmp_path / "ft"
+    shutil.copytree(cached / "cache", out / "cache")
+    cfg = TrainConfig.load(TINY)
+    cfg.init_from = str(ckpt)
+    cfg.max_steps = 2
+    cfg.loss_on = "served_gaps"
+    train(cfg, out, data, log=lambda *_: None)
+    start = torch.load(ckpt, map_location="cpu", weights_only=False)
+    done = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert done["step"] == 2
+    assert done["mean_local"] == start["mean_local"]
+    first = json.loads((out / "train.log").read_text().splitlines()[0])
+    assert first["step"] == 0 and np.isfinite(first["validation"]["total"])
+    cfg.model.d_model = 32
+    shutil.copytree(cached / "cache", tmp_path / "other" / "cache")
+    with pytest.raises(ValueError, match="init_from"):
+        train(cfg, tmp_path / "other", data, log=lambda *_: None)

@@ -70,13 +70,17 @@ class Attention(nn.Module):
         self.scale = 1.0 / math.sqrt(d // heads)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        n, length, d = x.shape
+        d = x.shape[-1]
         h = self.heads
-        qkv = self.qkv(x).reshape(n, length, 3, h, d // h).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]
-        att = torch.softmax(torch.matmul(q, k.transpose(-1, -2)) * self.scale, dim=-1)
-        y = torch.matmul(self.drop(att), v).transpose(1, 2).reshape(n, length, d)
-        return self.out(y)
+        # Heads are sliced off the last axis (q of every head, then k, then v) and attended one by one:
+        # the same numbers as a (3, heads) reshape and permute, without the transposed copies of q, k, v
+        # and of the result, which took a fifth of onnxruntime's time (benchmarks/bench_network.py).
+        parts = self.qkv(x).split(d // h, dim=-1)
+        ys = []
+        for i in range(h):
+            att = torch.softmax(torch.matmul(parts[i], parts[h + i].transpose(-1, -2)) * self.scale, dim=-1)
+            ys.append(torch.matmul(self.drop(att), parts[2 * h + i]))
+        return self.out(ys[0] if h == 1 else torch.cat(ys, dim=-1))
 
 
 class FeedForward(nn.Module):

@@ -59,8 +59,13 @@ class TrainConfig:
     schedule: str = "steps"
     # "served": the loss sees what the runtime serves, the input kept on observed slots (model v2's
     # runtime keeps them), so no capacity goes to reproducing what the network was given. "output": the
-    # raw network output everywhere (the first v2 model's loss).
+    # raw network output everywhere (the first v2 model's loss). "served_gaps": also the input on per-frame
+    # gaps of slots the window has in other frames, which the runtime serves as their temporal
+    # interpolation (``gaps="interpolate"``), so the loss only scores slots absent from the whole window.
     loss_on: str = "served"
+    # A checkpoint whose weights start this run (same model configuration): a fine-tune. The optimizer,
+    # step count and schedule start afresh; resuming a run folder still takes its own checkpoint first.
+    init_from: str | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -101,9 +106,26 @@ def fk_positions(rotations: torch.Tensor, bones: torch.Tensor, bone_slot: torch.
     return torch.einsum("bij,bwjc->bwic", path, vec)
 
 
-def served(pred: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    """The runtime's output: the input rotation on observed slots, the network's elsewhere. (B, W, S, 4)"""
-    return torch.where(batch["source_mask"].unsqueeze(-1) > 0, batch["rotations"], pred)
+LOSS_ON = ("served", "served_gaps", "output")
+
+
+def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = False) -> torch.Tensor:
+    """The runtime's output: the input rotation on observed slots, the network's elsewhere. (B, W, S, 4)
+
+    ``gaps``: a slot observed in some frame of the window is served as its input (the heuristic fill's
+    temporal interpolation) in every frame, as the runtime's default ``gaps="interpolate"`` serves it.
+    """
+    given = batch["source_mask"] > 0
+    if gaps:
+        given = given | given.any(dim=1, keepdim=True)
+    return torch.where(given.unsqueeze(-1), batch["rotations"], pred)
+
+
+def served_output(pred: torch.Tensor, batch: dict[str, torch.Tensor], loss_on: str) -> torch.Tensor:
+    """What the loss scores under ``loss_on`` (see ``TrainConfig.loss_on``)."""
+    if loss_on == "output":
+        return pred
+    return served(pred, batch, gaps=loss_on == "served_gaps")
 
 
 def losses(pred: torch.Tensor, batch: dict[str, torch.Tensor], rotation_weight: float) -> dict[str, torch.Tensor]:
@@ -185,7 +207,19 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
     train_clips = ds.train_clips()
     mean_local = mean_local_rotations([c.rotations for c in train_clips], [c.present for c in train_clips], slots)
     fill = cfg.model.residual
+    if cfg.loss_on not in LOSS_ON:
+        raise ValueError(f"loss_on must be one of {LOSS_ON}, not {cfg.loss_on!r}")
     model = MaskedPoseAutoencoder(cfg.model)
+    init = None
+    if cfg.init_from:
+        init = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
+        if ModelConfig.from_dict(init["model_config"]).to_dict() != cfg.model.to_dict():
+            raise ValueError(f"init_from {cfg.init_from}: its model configuration {init['model_config']} "
+                             f"differs from this run's {cfg.model.to_dict()}")
+        model.load_state_dict(init["model"])
+        # The fill must stay the one the starting weights learned on.
+        mean_local = np.asarray(init["mean_local"], dtype=mean_local.dtype)
+        log(f"weights from {cfg.init_from} (step {init['step']})")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     step, best, elapsed_before = 0, float("inf"), 0.0
     ckpt_path = out / "checkpoint.pt"
@@ -206,6 +240,12 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
     val_batches = [to_torch(val_sampler.sample(cfg.batch_size)) for _ in range(cfg.validation_batches)]
     log(f"model: {model.num_parameters()} parameters, attention {cfg.model.attention}, "
         f"d {cfg.model.d_model}, layers {cfg.model.layers}, window {cfg.model.window}")
+    if step == 0:
+        # Where the run starts (the heuristic fill itself for a fresh residual model, the starting
+        # weights for a fine-tune), on the same validation batches.
+        val0 = validate(model, val_batches, cfg.rotation_weight, cfg.loss_on)
+        record(step=0, validation=val0)
+        log(f"step 0: validation {val0['total']:.5f} (pos {val0['position']:.5f})")
     limit = min(cfg.max_steps, max_steps) if max_steps else cfg.max_steps
     start = time.time()
     last_ckpt = time.time()
@@ -238,9 +278,8 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
             g["lr"] = lr_at(step, cfg, minutes)
         batch = to_torch(batches.next())
         model.train()
-        pred = model(batch["rotations"], batch["source_mask"], batch["target_static"])
-        if cfg.loss_on == "served":
-            pred = served(pred, batch)
+        pred = served_output(model(batch["rotations"], batch["source_mask"], batch["target_static"]), batch,
+                             cfg.loss_on)
         loss = losses(pred, batch, cfg.rotation_weight)
         opt.zero_grad(set_to_none=True)
         loss["total"].backward()
@@ -327,9 +366,7 @@ def validate(model: MaskedPoseAutoencoder, batches: list[dict], rotation_weight:
     model.eval()
     acc: dict[str, float] = {}
     for b in batches:
-        pred = model(b["rotations"], b["source_mask"], b["target_static"])
-        if loss_on == "served":
-            pred = served(pred, b)
+        pred = served_output(model(b["rotations"], b["source_mask"], b["target_static"]), b, loss_on)
         for k, v in losses(pred, b, rotation_weight).items():
             acc[k] = acc.get(k, 0.0) + float(v) / len(batches)
     return acc
