@@ -142,6 +142,23 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     return out.reshape(q.shape)
 
 
+LEAF_KINDS = ("finger", "face", "tail")
+
+
+def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
+    """Finger, face and tail slots of a group (one hand's fingers, the jaw and eyes, the tail) of which the
+    source observes no slot at all: there is nothing in the clip to predict them from. (S,) bool -> (S,) bool"""
+    seen = np.asarray(seen, dtype=bool)
+    keys = list(zip(slots.groups, slots.kinds))
+    out = np.zeros(slots.num_slots, dtype=bool)
+    for key in set(keys):
+        if key[1] in LEAF_KINDS:
+            members = np.array([k == key for k in keys])
+            if not seen[members].any():
+                out |= members
+    return out
+
+
 def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,
                    fallback_local: np.ndarray | None = None) -> np.ndarray:
     """Temporal interpolation where a slot is observed in some frame, then the chain fill for the rest.

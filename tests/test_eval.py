@@ -274,9 +274,10 @@ def test_quick_run_numbers_are_finite_and_complete(quick_run):
     heuristics = {"Rest-pose fill", "Mean-pose fill", "Nearest-parent fill", "MoMa's input (heuristic fill)"}
     moma = {"MoMa", "MoMa (network output)"}
     assert p2_methods["per-frame"] == heuristics | moma | {"Temporal interpolation", "MoMa (network on the gaps)"}
-    assert p2_methods["whole-clip"] == heuristics | moma
+    assert p2_methods["whole-clip"] == heuristics | moma | {"MoMa (test-time mirroring)"}
     assert {r["method"] for r in res["p1"]["rows"]} == {"Copy (missing at rest)", "Nearest-parent fill", "Mean-pose fill",
-                                                       "MoMa's input (heuristic fill)", "MoMa", "MoMa (network output)"}
+                                                       "MoMa's input (heuristic fill)", "MoMa", "MoMa (network output)",
+                                                       "MoMa (test-time mirroring)"}
     assert {r["variant"] for r in res["p1"]["rows"]} == set(protocols.P1_VARIANTS)
     speed = res["p4"]
     # Speeds are reported, not judged here (benchmarks/ measures them): present and finite numbers.

@@ -258,6 +258,7 @@ def test_a_fine_tune_starts_from_the_given_weights(tiny_run, data, tmp_path):
     done = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert done["step"] == 2
     assert done["mean_local"] == start["mean_local"]
+    assert done["init_from"]["step"] == start["step"] and done["init_from"]["path"] == str(ckpt)
     first = json.loads((out / "train.log").read_text().splitlines()[0])
     assert first["step"] == 0 and np.isfinite(first["validation"]["total"])
     cfg.model.d_model = 32

@@ -180,3 +180,20 @@ def test_fills_are_shaped_like_their_input(lead):
     rot = random_rotations(lead + (7, S))
     observed = np.ones(lead + (7, S), dtype=bool)
     assert heuristic_fill(rot, observed, SLOTS).shape == rot.shape
+
+
+def test_unsupported_leaves_are_groups_the_source_has_nothing_of():
+    """One hand's fingers, the face (jaw, eyes) and the tail count as a group: a group with any slot seen
+    is supported; body and end slots never count."""
+    from moma_rt.fills import unsupported_leaves
+    from moma_rt.slots import default_slots
+    slots = default_slots()
+    kinds, groups = np.array(slots.kinds), np.array(slots.groups)
+    seen = kinds == "body"
+    seen[slots.index("eye_l")] = True
+    seen[slots.index("pinky3_r")] = True
+    out = unsupported_leaves(seen, slots)
+    assert np.array_equal(out, ((groups == "hand_l") & (kinds == "finger")) | (kinds == "tail"))
+    assert not unsupported_leaves(np.ones(slots.num_slots, dtype=bool), slots).any()
+    assert np.array_equal(unsupported_leaves(np.zeros(slots.num_slots, dtype=bool), slots),
+                          np.isin(kinds, ["finger", "face", "tail"]))

@@ -465,3 +465,106 @@ def test_per_frame_gaps_are_served_interpolated_and_absent_slots_by_the_network(
     assert quat.angle(quat.mul(quat.conj(out[:, foot]), expect[:, foot])).mean() > 0.3
     net = predict_slot_rotations(noisy, rot, observed, static, smooth_frames=0, gaps="network")
     assert quat.angle(quat.mul(quat.conj(net[::3, hand]), expect[::3, hand])).mean() > 0.3
+
+
+class _LeftHandedModel:
+    """A stand-in session that turns the left hand by ``angle`` about +y and leaves every other slot as
+    given: not mirror-symmetric, so test-time mirroring has something to average."""
+
+    def __init__(self, window: int, angle: float):
+        self.window, self.angle = window, angle
+        self.info = SimpleNamespace(slots=default_slots(), fills_input=False, mean_local_array=lambda: None)
+        self.hand = self.info.slots.index("hand_l")
+        self.batches = []
+
+    def run(self, rotations, source_mask, target_static):
+        self.batches.append(rotations.shape[0])
+        out = rotations.astype(np.float64).copy()
+        turn = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), self.angle)
+        out[:, :, self.hand] = quat.mul(turn, out[:, :, self.hand])
+        return out.astype(np.float32)
+
+
+def test_test_time_mirroring_averages_the_mirrored_prediction():
+    """mirror=True: each window also runs mirrored (sides swapped, one call for both), and the un-mirrored
+    prediction is averaged with the direct one, so a one-sided correction is halved and shows on the
+    other side mirrored; a model that returns its input is unchanged by it."""
+    slots = default_slots()
+    t, s = 40, slots.num_slots
+    rot = quat.identity((t, s))
+    observed = np.ones(s, dtype=bool)
+    static = np.zeros((s, 4))
+    angle = 0.4
+    model = _LeftHandedModel(16, angle)
+    plain = predict_slot_rotations(model, rot, observed, static, keep_observed=False, smooth_frames=0)
+    calls_plain = list(model.batches)
+    model.batches.clear()
+    both = predict_slot_rotations(model, rot, observed, static, keep_observed=False, smooth_frames=0,
+                                  mirror=True)
+    assert sum(model.batches) == 2 * sum(calls_plain) and len(model.batches) == len(calls_plain)
+    left, right = slots.index("hand_l"), slots.index("hand_r")
+    y = np.array([0.0, 1.0, 0.0])
+    np.testing.assert_allclose(quat.standardize(plain[:, left]),
+                               np.broadcast_to(quat.from_axis_angle(y, angle), (t, 4)), atol=1e-6)
+    np.testing.assert_allclose(quat.standardize(both[:, left]),
+                               np.broadcast_to(quat.from_axis_angle(y, angle / 2), (t, 4)), atol=1e-6)
+    np.testing.assert_allclose(quat.standardize(both[:, right]),
+                               np.broadcast_to(quat.from_axis_angle(y, -angle / 2), (t, 4)), atol=1e-6)
+    others = np.setdiff1d(np.arange(s), [left, right])
+    np.testing.assert_allclose(quat.standardize(both[:, others]), quat.identity((t, len(others))), atol=1e-6)
+    # An identity model: mirroring and un-mirroring give the input back exactly.
+    model.angle = 0.0
+    np.testing.assert_allclose(
+        quat.standardize(predict_slot_rotations(model, rot, observed, static, keep_observed=False,
+                                                smooth_frames=0, mirror=True)),
+        quat.identity((t, s)), atol=1e-6)
+
+
+class _TurningModel:
+    """A contract-2 stand-in: every slot it returns is its input turned by ``angle`` about its own +x."""
+
+    def __init__(self, window: int, angle: float, mean_local: np.ndarray):
+        self.window, self.angle = window, angle
+        self.info = SimpleNamespace(slots=default_slots(), fills_input=True, mean_local_array=lambda: mean_local)
+
+    def run(self, rotations, source_mask, target_static):
+        turn = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), self.angle)
+        return quat.mul(rotations.astype(np.float64), turn).astype(np.float32)
+
+
+def test_fingers_the_source_lacks_entirely_get_the_mean_pose_not_the_network():
+    """A hand whose fingers the source has none of is served the heuristic fill (the mean local rotation
+    relative to the served hand); a hand with one finger observed keeps the network's prediction of the
+    rest; fill_leaves=False serves the network everywhere."""
+    from moma_rt.fills import unsupported_leaves
+    slots = default_slots()
+    t, s = 24, slots.num_slots
+    rng = np.random.default_rng(2)
+    rot = quat.normalize(quat.identity((t, s)) + 0.2 * rng.normal(size=(t, s, 4)))
+    mean_local = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.full(s, 0.3))
+    finger = np.array([k == "finger" for k in slots.kinds])
+    left = np.array([g == "hand_l" for g in slots.groups]) & finger
+    observed = ~finger
+    observed[slots.index("index1_r")] = True  # the right hand has one finger link
+    leaves = unsupported_leaves(observed, slots)
+    assert np.array_equal(leaves, left)  # face and tail are observed here
+    model = _TurningModel(16, 0.5, mean_local)
+    out = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0)
+    # Heading-free comparisons: the stand-in's input has the clip's heading taken out.
+    from moma_rt import features
+    yaw = features.heading(rot[:, slots.index("hips")])
+    free = features.remove_heading(out, yaw)
+    for name in ("index1_l", "index3_l", "thumb2_l"):
+        i = slots.index(name)
+        p = int(slots.parents[i])
+        np.testing.assert_allclose(quat.standardize(free[:, i]),
+                                   quat.standardize(quat.mul(free[:, p], np.broadcast_to(mean_local[i], (t, 4)))),
+                                   atol=1e-6)
+    # The right hand's unobserved fingers are the network's: turned by the stand-in, not the mean pose.
+    i = slots.index("middle2_r")
+    p = int(slots.parents[i])
+    fill = quat.mul(free[:, p], np.broadcast_to(mean_local[i], (t, 4)))
+    assert np.min(quat.angle(quat.mul(quat.conj(fill), free[:, i]))) > 0.1
+    network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
+    i = slots.index("index2_l")
+    assert np.min(quat.angle(quat.mul(quat.conj(network[:, i]), out[:, i]))) > 0.1

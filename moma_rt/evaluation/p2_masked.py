@@ -77,6 +77,9 @@ def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
                     fills["Temporal interpolation"] = temporal_fill(rot, masked, hips)
                 fills["MoMa's input (heuristic fill)"] = model_input_fill(rot, masked, slots, mean_local, hips)
                 fills["MoMa"] = served
+                if form == "whole-clip":
+                    fills["MoMa (test-time mirroring)"] = predict_slot_rotations(
+                        session, rot, net_observed, static, batch_size=ctx.batch_size, mirror=True)
                 if form == "per-frame":
                     fills["MoMa (network on the gaps)"] = predict_slot_rotations(
                         session, rot, net_observed, static, batch_size=ctx.batch_size, gaps="network")

@@ -99,7 +99,7 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, data: Path | None = 
     slots = SlotSet.from_json(ck["slots"], "checkpoint slot list")
     training = {"data": ck.get("data_summary", {}), "split": ck.get("split", {}), "steps": ck.get("step"),
                 "validation": ck.get("validation"), "train_seconds": ck.get("train_seconds"),
-                "config": ck.get("config", {}),
+                "config": ck.get("config", {}), "init_from": ck.get("init_from"),
                 "licences": {g: LICENCES[g] for g, n in ck.get("data_summary", {}).get("frames_by_group", {}).items()
                              if g in LICENCES and n > 0},
                 "non_commercial": "bandai" in ck.get("data_summary", {}).get("frames_by_group", {})}

@@ -210,7 +210,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
     if cfg.loss_on not in LOSS_ON:
         raise ValueError(f"loss_on must be one of {LOSS_ON}, not {cfg.loss_on!r}")
     model = MaskedPoseAutoencoder(cfg.model)
-    init = None
+    init, lineage = None, None
     if cfg.init_from:
         init = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
         if ModelConfig.from_dict(init["model_config"]).to_dict() != cfg.model.to_dict():
@@ -219,6 +219,9 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         model.load_state_dict(init["model"])
         # The fill must stay the one the starting weights learned on.
         mean_local = np.asarray(init["mean_local"], dtype=mean_local.dtype)
+        # What the starting weights had behind them, so the final checkpoint states its whole training.
+        lineage = {"path": str(cfg.init_from), "step": init["step"], "train_seconds": init.get("train_seconds"),
+                   "validation": init.get("validation"), "init_from": init.get("init_from")}
         log(f"weights from {cfg.init_from} (step {init['step']})")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     step, best, elapsed_before = 0, float("inf"), 0.0
@@ -261,7 +264,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
                 "config": cfg.to_dict(), "model_config": cfg.model.to_dict(), "slots": slots.to_json(),
                 "data_summary": summary, "split": ds.split.to_dict(), "best_validation": best,
                 "mean_local": mean_local.tolist(), "sampler_state": batches.state,
-                "validation": val, "train_seconds": budget_minutes() * 60.0,
+                "validation": val, "train_seconds": budget_minutes() * 60.0, "init_from": lineage,
                 "wall_seconds": time.time() - start}
         tmp = path.with_suffix(".tmp")
         torch.save(meta, tmp)

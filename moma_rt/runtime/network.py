@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import features, quat
 from ..features import WindowPlan
-from ..fills import heuristic_fill
+from ..fills import chain_fill, heuristic_fill, unsupported_leaves
 from .session import ModelSession
 
 FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
@@ -23,12 +23,20 @@ FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalise
 # (jitter 3.2x the source's on P1 with model v1). One frame was enough for v1; model v2 still shook at
 # 1.2-1.5x on P1 with it, and two frames bring every P1 pattern to 0.94-1.04x at the same error (docs/model.md).
 SMOOTH_FRAMES = 2.0
+# Test-time mirroring: each window also goes through the network mirrored left/right, and the two
+# predictions are averaged (twice the network's work). Off by default; see docs/model.md.
+MIRROR = False
+# Fingers of a hand, the face or the tail that the source lacks entirely get the heuristic fill (the
+# training data's mean pose relative to the served parent), not the network's: with nothing of them in the
+# clip, its prediction was worse than the mean pose on held-out clips (P1 "no fingers", docs/model.md).
+FILL_UNSUPPORTED_LEAVES = True
 
 
 def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, observed: np.ndarray,
                            target_static: np.ndarray, *, keep_observed: bool = True, batch_size: int = 16,
                            hop: int | None = None, smooth_frames: float | None = None,
-                           gaps: str = "interpolate") -> np.ndarray:
+                           gaps: str = "interpolate", mirror: bool | None = None,
+                           fill_leaves: bool | None = None) -> np.ndarray:
     """Canonical per-slot rotations of the target for every frame.
 
     Args:
@@ -42,6 +50,11 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             fill (on held-out clips the model v2 network was 1.1-2.2x worse than it there, Table 4
             per-frame), "network" serves the network's correction of it. Slots missing from every frame
             are the network's either way.
+        mirror: also run every window mirrored across the sagittal plane (sides swapped) and average the
+            un-mirrored prediction with the direct one (None: ``MIRROR``).
+        fill_leaves: with ``keep_observed``, finger, face and tail slots of a group the source observes
+            nowhere (``fills.unsupported_leaves``) are served as the heuristic fill relative to their served
+            parents (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
@@ -73,9 +86,20 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     served_as_input = observed
     if keep_observed and gaps == "interpolate" and clip_fill is not None:
         served_as_input = observed | observed.any(axis=0)[None]
+    fill_leaves = FILL_UNSUPPORTED_LEAVES if fill_leaves is None else bool(fill_leaves)
+    leaves = None
+    if fill_leaves and keep_observed and session.info.fills_input:
+        leaves = unsupported_leaves(observed if observed.ndim == 1 else observed.any(axis=0), slots)
+        leaves = leaves if leaves.any() else None
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length
     static = np.broadcast_to(target_static.astype(np.float32), (batch_size, s, 4))
+    mirror = MIRROR if mirror is None else bool(mirror)
+    if mirror:
+        sides = features.mirror_slots(slots)
+        # The mirrored target: sides swapped, lateral (x) offsets negated; the presence bit stays.
+        mirrored_static = np.broadcast_to((target_static[sides] * np.array([-1.0, 1.0, 1.0, 1.0]))
+                                          .astype(np.float32), (batch_size, s, 4))
     acc = np.zeros((t, s, 4))
     weights = plan.weights()
     offsets = np.arange(length)
@@ -92,7 +116,16 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             # Slots absent for the whole clip: the chain and mean-pose fill, frame by frame.
             rot = heuristic_fill(rot, mask > 0, slots, mean_local).astype(np.float32)
         win_rot, win_mask = rot[local], mask[local]
-        out = session.run(win_rot, win_mask, static[: len(starts)])
+        n = len(starts)
+        if mirror:
+            both = session.run(np.concatenate([win_rot, features.mirror_rotations(win_rot, sides)]),
+                               np.concatenate([win_mask, win_mask[..., sides]]),
+                               np.concatenate([static[:n], mirrored_static[:n]]))
+            out, back = both[:n], features.mirror_rotations(both[n:], sides)
+            out = quat.normalize(out + np.where(np.sum(out * back, axis=-1, keepdims=True) < 0, -back, back))
+            out = out.astype(np.float32)
+        else:
+            out = session.run(win_rot, win_mask, static[:n])
         if keep_observed:
             # Observed slots are served as given, so the cross-fade and the smoothing of their neighbours
             # read the given rotation there too, not the network's (a model trained on the served output
@@ -127,6 +160,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             if served_as_input is not observed:
                 gap = served_as_input[sl] & ~observed[sl]
                 pred[gap] = clip_fill[sl][gap]
+            if leaves is not None:
+                pred = quat.normalize(chain_fill(pred, ~leaves, slots, mean_local))
         acc[sl] = features.add_heading(pred, yaw[sl])
     return acc
 

@@ -92,12 +92,16 @@ class Retargeter:
             first ``method="moma"`` call, so copy-only use needs none.
         threads: onnxruntime intra-op threads (default: the cores this process may use).
         batch_size: windows per onnxruntime call.
+        mirror: test-time mirroring: every window also goes through the network mirrored left/right and
+            the two predictions are averaged (twice the network's work; docs/model.md).
     """
 
-    def __init__(self, model: str | Path | None = None, threads: int | None = None, batch_size: int = 8):
+    def __init__(self, model: str | Path | None = None, threads: int | None = None, batch_size: int = 8,
+                 mirror: bool = False):
         self._model_path = model
         self.threads = threads
         self.batch_size = batch_size
+        self.mirror = bool(mirror)
         self._session: ModelSession | None = None
         self._collision_models: dict = {}
         self._target_file: tuple | None = None  # ((path, mtime, size), Character) of the last target file
@@ -207,7 +211,7 @@ class Retargeter:
         times["features"] = time.perf_counter() - t
         t = time.perf_counter()
         pred = predict_slot_rotations(session, rotations, src.present, target_static(tgt),
-                                      keep_observed=keep, batch_size=self.batch_size)
+                                      keep_observed=keep, batch_size=self.batch_size, mirror=self.mirror)
         del rotations
         times["network"] = time.perf_counter() - t
         t = time.perf_counter()
