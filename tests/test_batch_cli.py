@@ -260,7 +260,7 @@ def test_info_prints_the_models_metadata(tiny_model, tmp_path, capsys, monkeypat
 
 
 def test_changed_settings_make_outputs_out_of_date(tmp_path, data, tiny_model):
-    """A different --lambda or --method redoes the clip, the same settings skip it."""
+    """A different --lambda, --method or --mirror redoes the clip, the same settings skip it."""
     from moma_rt.runtime.batch import BatchSettings, run_batch
     src = tmp_path / "in"
     src.mkdir()
@@ -274,3 +274,5 @@ def test_changed_settings_make_outputs_out_of_date(tmp_path, data, tiny_model):
     assert len(same.skipped) == 1 and not same.done
     other = run_batch([str(src)], BatchSettings(**base, method="copy"), progress=False)
     assert len(other.done) == 1 and not other.skipped
+    mirrored = run_batch([str(src)], BatchSettings(**base, mirror=True), progress=False)
+    assert len(mirrored.done) == 1 and not mirrored.skipped

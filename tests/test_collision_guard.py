@@ -65,9 +65,9 @@ def test_no_frame_comes_back_with_more_pairs_than_it_was_given(data):
         assert np.any(rep.kept != KEPT_INPUT)
 
 
-@pytest.mark.xfail(reason="issue 11 goal not met yet: foot skate on girl's RunTrack with the unfiltered model "
-                          "rises above 1.05x (see docs/collision.md, round 3)", strict=False)
 def test_root_stays_and_planted_feet_do_not_slide(data):
+    """Issue 11's foot-skate goal on girl's RunTrack with the unfiltered model (round 3 missed it; it has
+    held since the foot-contact term and the guard, so this is no longer an expected failure)."""
     from moma_rt.runtime.metrics import foot_skate
 
     girl, _, copied, _, _ = _girl_case(str(data / GIRL))

@@ -48,6 +48,7 @@ class BatchSettings:
     jobs: int = 1
     threads: int | None = None
     force: bool = False
+    mirror: bool = False  # test-time mirroring of the network (Retargeter(mirror=True))
 
 
 @dataclass(frozen=True)
@@ -180,6 +181,8 @@ def settings_fingerprint(settings: BatchSettings) -> str:
     """What decides an output besides its source: changing any of it makes outputs out of date."""
     keys = {k: getattr(settings, k) for k in ("target", "format", "model", "optimize", "lam", "method", "mapping")}
     keys["version"] = __version__
+    if settings.mirror:  # only when on, so outputs made before the option existed stay up to date
+        keys["mirror"] = True
     return hashlib.sha1(json.dumps(keys, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

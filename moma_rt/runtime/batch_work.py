@@ -40,7 +40,7 @@ def init_worker(index: int, settings: BatchSettings, threads: int, core_slices: 
     _WORKER["settings"] = settings
     _WORKER["targets"] = {}
     from .retargeter import Retargeter
-    _WORKER["retargeter"] = Retargeter(settings.model, threads=threads)
+    _WORKER["retargeter"] = Retargeter(settings.model, threads=threads, mirror=settings.mirror)
     if settings.target:
         _target(settings.target)  # loaded now, once; an error is kept and reported on each clip
 

@@ -182,6 +182,7 @@ class Retargeter:
         if method == "moma":
             report["model"] = str(self.session.path)
             report["keep_observed"] = keep
+            report["mirror"] = self.mirror
         if optimize and character.has_mesh:
             t3 = time.perf_counter()
             out, creport = self._optimize(out, character, tgt_rig, settings, options)
