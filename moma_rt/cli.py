@@ -73,6 +73,10 @@ def _info(args) -> int:
         d = t.get("data", {})
         print(f"trained {t.get('steps')} steps on {d.get('clips_train')} clips ({d.get('frames_train')} frames); "
               f"held out {d.get('clips_held_out')} clips")
+        stage = t.get("init_from")
+        while isinstance(stage, dict):  # a fine-tune: the runs its starting weights came from
+            print(f"  starting from {stage.get('path')} ({stage.get('step')} steps)")
+            stage = stage.get("init_from")
         for g, lic in t.get("licences", {}).items():
             print(f"  data {g}: {lic}")
         if t.get("non_commercial"):

@@ -66,6 +66,10 @@ def test_checkout_finds_the_default_model(default_model, monkeypatch):
     proc = run([sys.executable, "-m", "moma_rt.cli", "info"], env={"MOMA_MODEL": ""})
     assert proc.returncode == 0, proc.stderr
     assert str(found) in proc.stdout or str(default_model) in proc.stdout
+    # The shipped model is a fine-tune: its metadata names the run it started from, and `info` says so.
+    start = s.info.training.get("init_from")
+    assert isinstance(start, dict) and start["step"] > 0
+    assert f"starting from {start['path']} ({start['step']} steps)" in proc.stdout
 
 
 def _copy_project(dest: Path) -> Path:
