@@ -149,13 +149,12 @@ def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     """Finger, face and tail slots of a group (one hand's fingers, the jaw and eyes, the tail) of which the
     source observes no slot at all: there is nothing in the clip to predict them from. (S,) bool -> (S,) bool"""
     seen = np.asarray(seen, dtype=bool)
-    keys = list(zip(slots.groups, slots.kinds))
+    groups, kinds = np.array(slots.groups), np.array(slots.kinds)
     out = np.zeros(slots.num_slots, dtype=bool)
-    for key in set(keys):
-        if key[1] in LEAF_KINDS:
-            members = np.array([k == key for k in keys])
-            if not seen[members].any():
-                out |= members
+    for group, kind in set(zip(slots.groups, slots.kinds)):
+        members = (groups == group) & (kinds == kind)
+        if kind in LEAF_KINDS and not seen[members].any():
+            out |= members
     return out
 
 

@@ -102,7 +102,8 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
                     copy_hips(poor, poor_rig, rig), full.fps, full.name),
                 "MoMa": ctx.retargeter.retarget(poor, character, optimize=False, method="moma",
                                                 source_mapping=oracle).motion,
-                "MoMa (test-time mirroring)": _mirrored(ctx.retargeter, poor, character, oracle),
+                "MoMa (test-time mirroring)": ctx.retargeter.retarget(poor, character, optimize=False, method="moma",
+                                                                      source_mapping=oracle, mirror=True).motion,
                 # The other inference choice: every slot from the network, observed ones included.
                 "MoMa (network output)": ctx.retargeter.retarget(poor, character, optimize=False, method="moma",
                                                                  source_mapping=oracle, keep_observed=False).motion,
@@ -119,12 +120,3 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
         ctx.say(f"p1: {ref.key}: {full.num_frames} frames, {time.perf_counter() - t0:.1f} s")
     return {"rows": rows, "skipped": skipped, "variants": {k: v.__doc__ for k, v in P1_VARIANTS.items()}}
 
-
-def _mirrored(retargeter, motion, character, mapping):
-    """MoMa with test-time mirroring (``Retargeter(mirror=True)``), the same retargeter otherwise."""
-    before = retargeter.mirror
-    retargeter.mirror = True
-    try:
-        return retargeter.retarget(motion, character, optimize=False, method="moma", source_mapping=mapping).motion
-    finally:
-        retargeter.mirror = before

@@ -210,7 +210,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
     if cfg.loss_on not in LOSS_ON:
         raise ValueError(f"loss_on must be one of {LOSS_ON}, not {cfg.loss_on!r}")
     model = MaskedPoseAutoencoder(cfg.model)
-    init, lineage = None, None
+    lineage = None
     if cfg.init_from:
         init = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
         if ModelConfig.from_dict(init["model_config"]).to_dict() != cfg.model.to_dict():

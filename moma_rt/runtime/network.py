@@ -123,7 +123,6 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
                                np.concatenate([static[:n], mirrored_static[:n]]))
             out, back = both[:n], features.mirror_rotations(both[n:], sides)
             out = quat.normalize(out + np.where(np.sum(out * back, axis=-1, keepdims=True) < 0, -back, back))
-            out = out.astype(np.float32)
         else:
             out = session.run(win_rot, win_mask, static[:n])
         if keep_observed:

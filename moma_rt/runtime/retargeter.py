@@ -115,7 +115,7 @@ class Retargeter:
 
     def retarget(self, source: Motion | str | Path, target: Character | str | Path, *, optimize: bool = True,
                  lam: float = 0.7, method: str = "moma", mapping=None, source_mapping=None,
-                 clip: str | int | None = None, keep_observed: bool | None = None,
+                 clip: str | int | None = None, keep_observed: bool | None = None, mirror: bool | None = None,
                  optimizer_options: dict | None = None) -> RetargetResult:
         """Retarget ``source`` onto ``target``.
 
@@ -128,6 +128,7 @@ class Retargeter:
             mapping: the target's slot mapping override: a JSON/TOML file, a dict or a SlotMapping.
             source_mapping: the same for the source.
             keep_observed: observed slots keep their source rotation (default: what the model says).
+            mirror: test-time mirroring for this call (default: the Retargeter's ``mirror``).
             optimizer_options: extra keyword arguments for ``optimize_collisions`` (``OptimizerSettings``
                 fields, or collision-model options); λ is ``lam``, not one of them.
         """
@@ -165,7 +166,8 @@ class Retargeter:
             out = retarget_copy(motion, character, source_rig=src_rig, target_rig=tgt_rig, plant=False)
             times["network"] = 0.0
         else:
-            out, net_times, keep = self._network(motion, src_rig, tgt_rig, keep_observed)
+            mirror = self.mirror if mirror is None else bool(mirror)
+            out, net_times, keep = self._network(motion, src_rig, tgt_rig, keep_observed, mirror)
             times.update(net_times)
         # Leg-length scaling ignores ankle heights: stand the mesh on the floor (not for a clip on its own rig).
         shift = 0.0 if same_rig(motion.skeleton, character.skeleton) else floor_shift(out, character, tgt_rig.height)
@@ -182,7 +184,7 @@ class Retargeter:
         if method == "moma":
             report["model"] = str(self.session.path)
             report["keep_observed"] = keep
-            report["mirror"] = self.mirror
+            report["mirror"] = mirror
         if optimize and character.has_mesh:
             t3 = time.perf_counter()
             out, creport = self._optimize(out, character, tgt_rig, settings, options)
@@ -195,7 +197,8 @@ class Retargeter:
         report["seconds"] = {k: round(v, 4) for k, v in times.items()}
         return RetargetResult(out, character, report)
 
-    def _network(self, motion: Motion, src: CanonicalRig, tgt: CanonicalRig, keep_observed: bool | None):
+    def _network(self, motion: Motion, src: CanonicalRig, tgt: CanonicalRig, keep_observed: bool | None,
+                 mirror: bool):
         from .network import predict_slot_rotations
 
         session = self.session
@@ -212,7 +215,7 @@ class Retargeter:
         times["features"] = time.perf_counter() - t
         t = time.perf_counter()
         pred = predict_slot_rotations(session, rotations, src.present, target_static(tgt),
-                                      keep_observed=keep, batch_size=self.batch_size, mirror=self.mirror)
+                                      keep_observed=keep, batch_size=self.batch_size, mirror=mirror)
         del rotations
         times["network"] = time.perf_counter() - t
         t = time.perf_counter()
