@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from moma_rt.runtime.collision.guard import ClipGuard, frame_increments, smooth_increments, smooth_scales
+from moma_rt.runtime.collision.guard import (ClipGuard, frame_increments, smooth_increments, smooth_scales,
+                                             smootherstep)
 from moma_rt.runtime.collision.report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED
 from moma_rt.runtime.metrics import mean_jerk
 
@@ -34,9 +35,9 @@ class _Solver:
         return self.inputs[t] >= k
 
 
-def _run(pairs, inputs, increments, half_width):
+def _run(pairs, inputs, increments, width, slack=0, share=0.0):
     solver = _Solver(pairs, inputs, increments)
-    delta, kept, count, _ = ClipGuard(solver, increments, half_width).run()
+    delta, kept, count, _ = ClipGuard(solver, increments, width, slack=slack, share=share).run()
     scale = np.linalg.norm(delta.reshape(len(inputs), -1), axis=1) / np.linalg.norm(
         increments.reshape(len(inputs), -1), axis=1)
     return scale, kept, count, solver
@@ -45,11 +46,24 @@ def _run(pairs, inputs, increments, half_width):
 def test_smooth_scales_stay_below_the_admissible_ones_and_ramp():
     a = np.ones(21)
     a[10] = 0.25
-    s = smooth_scales(a, 3)
+    s = smooth_scales(a, 6)
     assert np.all(s <= a + 1e-12) and s[10] == 0.25
     assert np.max(np.abs(np.diff(s))) < 0.3      # a ramp, not a step of 0.75
     assert s[0] == 1.0 and s[-1] == 1.0          # far frames keep all of it
+    assert np.all(np.diff(s[10:]) >= 0) and np.all(np.diff(s[:11]) <= 0)
     assert np.array_equal(smooth_scales(a, 0), a)
+
+
+def test_the_ramp_has_no_kink_where_a_frame_must_come_back_to_the_input():
+    # The smootherstep leaves a frame given back with zero slope; a linear ramp meets it at a corner (the jerk).
+    assert np.allclose(smootherstep(np.array([0.0, 0.5, 1.0])), [0.0, 0.5, 1.0])
+    a = np.ones(41)
+    a[20] = 0.0
+    s = smooth_scales(a, 10)
+    linear = np.minimum(1.0, np.abs(np.arange(41) - 20) / 10.0)
+    assert np.all(s <= a) and np.isclose(s[21], smootherstep(np.float64(0.1)))
+    assert np.abs(np.diff(s, 3)).max() < 0.5 * np.abs(np.diff(linear, 3)).max()
+    assert s[21] < 0.02 and s[30] == 1.0
 
 
 def test_a_frame_that_cannot_keep_its_correction_takes_its_neighbours_down_smoothly():
@@ -58,13 +72,13 @@ def test_a_frame_that_cannot_keep_its_correction_takes_its_neighbours_down_smoot
     inputs = np.full(nt, 10)
     # Frame 12 has more pairs than its input unless scaled to a quarter; every other frame is fine at any scale.
     pairs = lambda t, a: 3 if t != 12 or a <= 0.25 + 1e-9 else 30   # noqa: E731
-    scale, kept, count, solver = _run(pairs, inputs, inc, half_width=4)
+    scale, kept, count, solver = _run(pairs, inputs, inc, width=10)
     assert np.all(count <= inputs)
     assert np.isclose(scale[12], 0.25) and kept[12] == KEPT_CHECKED
     assert kept[0] == KEPT_SOLVED and kept[-1] == KEPT_SOLVED
     assert np.max(np.abs(np.diff(scale))) < 0.3
     # Against each frame on its own (the pop), the motion of the scale is far smoother.
-    alone, _, _, _ = _run(pairs, inputs, inc, half_width=0)
+    alone, _, _, _ = _run(pairs, inputs, inc, width=0)
     assert np.isclose(alone[11], 1.0) and np.isclose(alone[12], 0.25)
     assert mean_jerk(scale[:, None, None], 1.0) < 0.5 * mean_jerk(alone[:, None, None], 1.0)
 
@@ -80,7 +94,7 @@ def test_neighbours_that_fail_at_their_smooth_scale_drop_a_level_and_no_frame_ge
         if t in (6, 7) and 0.3 < a < 1.0 - 1e-9:
             return 9
         return 1
-    scale, kept, count, solver = _run(pairs, inputs, inc, half_width=3)
+    scale, kept, count, solver = _run(pairs, inputs, inc, width=8)
     assert kept[8] == KEPT_INPUT and scale[8] == 0.0
     assert np.all(count[kept != KEPT_INPUT] <= inputs[kept != KEPT_INPUT])
     for t in (6, 7):
@@ -109,11 +123,11 @@ def _hump(t, a):
     return 9 if 1e-9 < a < 1.0 - 1e-9 else 1
 
 
-def _run_breaks(breaks, half_width=2, nt=12):
+def _run_breaks(breaks, width=3, nt=12):
     inc = np.ones((nt, 1, 3))
     inputs = np.full(nt, 5)
     solver = _Solver(_hump, inputs, inc)
-    delta, kept, count, _ = ClipGuard(solver, inc, half_width, breaks=breaks).run()
+    delta, kept, count, _ = ClipGuard(solver, inc, width, breaks=breaks).run()
     return np.linalg.norm(delta.reshape(nt, -1), axis=1) / np.linalg.norm(inc.reshape(nt, -1), axis=1), kept, count
 
 
@@ -121,8 +135,25 @@ def test_a_ramp_that_cannot_pass_is_cut_instead_of_giving_the_clip_back():
     # Without cuts, each frame the ramp gives back forces its neighbour down: the whole clip comes back.
     scale, kept, _ = _run_breaks(False)
     assert np.all(kept == KEPT_INPUT)
-    # With them, frame 0 takes at most its ramp's width (2 frames) with it; the rest keep their correction.
+    # With them, frame 0 takes at most its ramp's width (3 frames) with it; the rest keep their correction.
     scale, kept, count = _run_breaks(True)
-    assert np.all(kept[:3] == KEPT_INPUT) and np.all(scale[:3] == 0.0)
-    assert np.all(kept[3:] == KEPT_SOLVED) and np.allclose(scale[3:], 1.0)
-    assert np.all(count[3:] <= 5)
+    assert np.all(kept[:4] == KEPT_INPUT) and np.all(scale[:4] == 0.0)
+    assert np.all(kept[4:] == KEPT_SOLVED) and np.allclose(scale[4:], 1.0)
+    assert np.all(count[4:] <= 5)
+
+
+def test_the_slack_lets_a_frame_keep_a_correction_that_grazes_a_few_more_faces():
+    nt = 20
+    inc = np.ones((nt, 1, 3))
+    inputs = np.full(nt, 20)
+    # Frame 10's correction touches two more pairs than its input at every scale; the rest remove most.
+    pairs = lambda t, a: 22 if t == 10 and a > 0 else (2 if a > 0 else 20)   # noqa: E731
+    strict, kept, count, _ = _run(pairs, inputs, inc, width=6)
+    assert kept[10] == KEPT_INPUT and strict[10] == 0.0 and np.all(count[kept != KEPT_INPUT] <= 20)
+    loose, kept, count, _ = _run(pairs, inputs, inc, width=6, slack=2)
+    assert np.all(kept == KEPT_SOLVED) and np.allclose(loose, 1.0) and count[10] == 22
+    # The share: 10% of a frame's own pairs (22 -> 2) is the same slack; 1 pair is not enough.
+    share, kept, _, _ = _run(pairs, inputs, inc, width=6, share=0.1)
+    assert np.all(kept == KEPT_SOLVED)
+    tight, kept, _, _ = _run(pairs, inputs, inc, width=6, slack=1)
+    assert kept[10] == KEPT_INPUT

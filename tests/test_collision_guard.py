@@ -1,4 +1,5 @@
-"""The optimizer never hands back a frame with more penalised collisions than it was given, and the pairs
+"""The optimizer never hands back a frame with more penalised collisions than it was given (beyond the guard's
+slack of a few pairs; none with the slack off), and the pairs
 that are not body contact (seam neighbours, blended skin) are never penalised. Real characters of
 ../shared/data (skipped without it)."""
 
@@ -12,6 +13,7 @@ import pytest
 import moma_rt
 from moma_rt.runtime import retargeter as rtg
 from moma_rt.runtime.collision import CollisionModel, frame_collisions, optimize_collisions
+from moma_rt.runtime.collision.guard import within_slack
 from moma_rt.runtime.collision.report import KEPT_INPUT
 
 pytestmark = pytest.mark.real_data
@@ -38,7 +40,8 @@ def _girl_runs(path: str):
     girl, _, copied, rig, unfiltered = _girl_case(path)
     options = dict(model=unfiltered, variable_joints=rtg.variable_joints(rig))
     smoothed = optimize_collisions(copied, girl, **options)
-    unsmoothed = optimize_collisions(copied, girl, smooth_frames=0, **options)
+    # Without smoothing, and with the strict guard (no slack).
+    unsmoothed = optimize_collisions(copied, girl, smooth_frames=0, guard_slack=0, guard_share=0.0, **options)
     return smoothed, unsmoothed
 
 
@@ -54,7 +57,9 @@ def test_no_frame_comes_back_with_more_pairs_than_it_was_given(data):
     girl, _, copied, _, unfiltered = _girl_case(str(data / GIRL))
     for out, rep in _girl_runs(str(data / GIRL)):
         assert rep.collisions_before.sum() > 100  # the unfiltered model sees the hair and seam folds
-        assert np.all(rep.collisions_after <= rep.collisions_before)
+        assert np.all(within_slack(rep.collisions_after, rep.collisions_before, rep.settings))
+        if rep.settings.guard_slack == 0:
+            assert np.all(rep.collisions_after <= rep.collisions_before)
         assert rep.collisions_after.sum() < rep.collisions_before.sum()
         # The report counts exactly the motion handed back.
         after, fie = frame_collisions(unfiltered, girl, out)

@@ -8,6 +8,7 @@ import pytest
 from moma_rt.errors import InvalidDataError
 from moma_rt.runtime import optimize_collisions as lazy_entry
 from moma_rt.runtime.collision import CollisionModel, optimize_collisions
+from moma_rt.runtime.collision.guard import within_slack
 from moma_rt.runtime.collision.synthetic import bend_motion, capsule_chain
 from moma_rt.runtime.metrics import mse
 
@@ -119,7 +120,7 @@ def test_fast_source_is_solved_at_the_model_rate_and_interpolated(chain):
     m = replace(bend_motion(chain, angles), fps=120.0)
     out, rep = optimize_collisions(m, chain)
     assert rep.settings.step(m.fps) == 4
-    assert np.all(rep.collisions_after <= rep.collisions_before)
+    assert np.all(within_slack(rep.collisions_after, rep.collisions_before, rep.settings))
     assert rep.collisions_after.sum() < rep.collisions_before.sum()
     # Frames between the solved ones were interpolated (every frame moved, not only every 4th).
     moved = np.any(np.abs(out.rotations - m.rotations) > 1e-9, axis=(1, 2))
@@ -135,5 +136,52 @@ def test_per_frame_mode_is_the_window_solver_without_temporal_terms(chain):
     m = bend_motion(chain, np.linspace(55.0, 70.0, 6))
     out, rep = optimize_collisions(m, chain, temporal=False)
     assert rep.settings.temporal is False
-    assert np.all(rep.collisions_after <= rep.collisions_before)
+    assert np.all(within_slack(rep.collisions_after, rep.collisions_before, rep.settings))
     assert rep.collisions_after.sum() < rep.collisions_before.sum()
+
+
+def _smoothing_case(chain, noise: float):
+    """A slow bend of the chain and a solver stub whose solved increments wobble by ``noise`` radians."""
+    from types import SimpleNamespace
+
+    from moma_rt.runtime.collision.report import FrameCounter
+
+    m = bend_motion(chain, np.linspace(50.0, 56.0, 40))
+    variable = np.array([1, 2])
+    counter = FrameCounter(CollisionModel(chain), chain, m, variable)
+    rng = np.random.default_rng(3)
+    solved = 0.1 + noise * rng.standard_normal((40, 2, 3))
+    return SimpleNamespace(counter=counter, keys=np.arange(40), solved=solved, base_pos=m.fk()[1] * counter.scale)
+
+
+def test_the_smoothing_widens_until_the_correction_adds_no_more_than_the_jerk_budget(chain):
+    from moma_rt.runtime.collision import OptimizerSettings
+    from moma_rt.runtime.collision.guard import smooth_increments
+    from moma_rt.runtime.collision.optimizer import _smoothing_choice
+    from moma_rt.runtime.metrics import mean_jerk
+
+    solver = _smoothing_case(chain, 0.02)
+    narrow = smooth_increments(solver.solved, 3.0)
+    # A budget any correction meets: the narrowest width, as with one width.
+    loose = _smoothing_choice(solver, 40, OptimizerSettings(jerk_budget=1e9))[0]
+    assert np.allclose(loose, narrow)
+    assert np.allclose(_smoothing_choice(solver, 40, OptimizerSettings(max_smooth_frames=3.0))[0], narrow)
+    # The default budget on a slow clip: a wider Gaussian, so a smoother correction.
+    tight, narrowest, _ = _smoothing_choice(solver, 40, OptimizerSettings())
+    assert np.allclose(narrowest, narrow)
+    assert mean_jerk(tight, 1.0) < 0.7 * mean_jerk(narrow, 1.0)
+    assert np.allclose(tight, smooth_increments(solver.solved, 9.0)) or np.allclose(
+        tight, smooth_increments(solver.solved, 6.0)) or np.allclose(tight, smooth_increments(solver.solved, 4.5))
+
+
+def test_settings_reject_a_jerk_budget_below_one_and_a_bad_share():
+    from moma_rt.runtime.collision import OptimizerSettings
+
+    with pytest.raises(InvalidDataError, match="jerk_budget"):
+        OptimizerSettings(jerk_budget=0.9)
+    with pytest.raises(InvalidDataError, match="guard_share"):
+        OptimizerSettings(guard_share=1.0)
+    with pytest.raises(InvalidDataError, match="guard_slack"):
+        OptimizerSettings(guard_slack=-1)
+    assert OptimizerSettings(temporal=False).solved().smoothing_widths() == (0.0,)
+    assert OptimizerSettings().smoothing_widths() == (3.0, 4.5, 6.0, 9.0)

@@ -5,33 +5,39 @@ Once every key frame is solved, each output frame ``t`` gets ``a_t * C_t``:
 - ``C``: the solved increments of the key frames under a Gaussian over time (``smooth_frames`` key frames), and
   between key frames (sources faster than ``solve_fps``) their cubic spline. (T, n, 3)
 - ``a``: the correction's scale, in [0, 1]. A frame's *admissible* scale is the first of ``SCALE_LEVELS``
-  (1, 0.75, 0.5, 0.25) at which it has no more penalised pairs than the input frame, else 0 (the input, to the
-  bit). Taken frame by frame that would pop (a frame at 0.25 between frames at 1 is a step in the motion), so the
-  scales are made smooth over time: the admissible scales' lower envelope that rises by at most
-  ``1 / (fallback_frames + 1)`` per key frame, under a Gaussian of half ``fallback_frames``, and never above
-  the frame's own admissible scale. A frame whose
-  smooth scale differs from every scale it passed at is checked there; where that check fails its admissible
-  scale drops a level and the curve is made again, until every frame is checked (each round lowers some scale
-  by a level, so it ends; after ``MAX_ROUNDS`` an unchecked frame takes its largest checked scale below).
+  (1, 0.75, 0.5, 0.25) at which it has no more penalised pairs than the input frame, up to a small slack
+  (``n - max(slack, floor(share * n)) <= input``; :class:`~.OptimizerSettings` ``guard_slack`` and
+  ``guard_share``), else 0 (the input, to the bit). The slack is there because the count is a knife edge: a
+  correction that lifts an arm out of a robe often touches one or two more cloth faces on its way, and
+  refusing it for that pops the motion, which an animator notices more than a graze.
+  Taken frame by frame the scales would pop (a frame at 0.25 between frames at 1 is a step in the motion), so
+  the scale curve is the admissible scales' lower envelope under a smooth ramp: ``a_t = min_s (adm_s +
+  ramp(|t - s|))``, ``ramp`` the smootherstep from 0 to 1 over ``width`` frames (zero first and second
+  derivatives at both ends, so a frame that must come back to the input is approached without a kink, which
+  is what the jerk ratio sees). A frame whose scale on the curve differs from every scale it passed at is
+  checked there; where that check fails its admissible scale drops a level and the curve is made again,
+  until every frame is checked (each round lowers some scale by a level, so it ends; after ``MAX_ROUNDS``
+  an unchecked frame takes its largest checked scale below).
 
-So no output frame has more penalised pairs than its input frame, as before, and a frame that cannot keep all of
-its correction takes its neighbours down with it over a ramp instead of standing out.
+So no output frame has more penalised pairs than its input frame (beyond the slack), and a frame that cannot
+keep all of its correction takes its neighbours down with it over a smooth ramp instead of standing out.
 
 A ramp can only go down as far as its frames pass. Where a correction is worse than the input at every scale
 between 0 and 1 (the limb passes through another part on its way out, as on the Wizard's robe), lowering the
 ramp's frames to the next level gives them back as the input, which takes *their* neighbours down, and so
-on: one frame that had to be given back could return the whole clip unchanged. With ``breaks`` (the
-default), a frame that passes at its own admissible scale is never given back only because of a neighbour's
-ramp farther than ``fallback_frames`` from a frame given back on its own account (the ramp's promised width):
-the curve is cut between it and that neighbour instead (a step, the one place the motion changes at once),
-and each piece is made smooth on its own.
+on. With ``breaks`` (``ramp_breaks``, off by default since round 7), a frame that passes at its own
+admissible scale is never given back only because of a neighbour's ramp farther than the ramp's width from a
+frame given back on its own account: the curve is cut between it and that neighbour instead (a step, the one
+place the motion changes at once), and each piece is made smooth on its own. Round 7 measured the steps as
+the largest share of the jerk on the cloth characters (docs/collision.md), so the default takes the
+domino's lost removal instead.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.ndimage import gaussian_filter1d, minimum_filter1d
+from scipy.ndimage import gaussian_filter1d
 
 from .report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED
 
@@ -59,28 +65,46 @@ def frame_increments(keys: np.ndarray, key_increments: np.ndarray, nt: int) -> n
     return out
 
 
-def _envelope(a: np.ndarray, slope: float) -> np.ndarray:
-    """The largest curve below ``a`` that changes by at most ``slope`` per frame: min over s of
-    ``a_s + slope |t - s|``, from the left and from the right. (T,) -> (T,)"""
-    ramp = np.arange(a.shape[0]) * slope
-    left = ramp + np.minimum.accumulate(a - ramp)
-    right = -ramp + np.minimum.accumulate((a + ramp)[::-1])[::-1]
-    return np.minimum(left, right)
+def smootherstep(x: np.ndarray) -> np.ndarray:
+    """0 at x <= 0, 1 at x >= 1, with zero first and second derivatives at both ends. (...) -> same"""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * x * (x * (6.0 * x - 15.0) + 10.0)
 
 
-def smooth_scales(admissible: np.ndarray, half_width: int, cuts: np.ndarray | None = None) -> np.ndarray:
-    """Scales that change smoothly over time and never exceed ``admissible``: its lower envelope with slope
-    ``1 / (half_width + 1)`` per frame, its corners rounded by a Gaussian of ``half_width / 2`` frames, capped
-    by ``admissible`` and brought back under the slope. ``cuts`` (T - 1,) bool: the curve may step between
-    frames t and t + 1 where ``cuts[t]``; each piece between cuts is made smooth on its own. (T,) -> (T,)"""
-    if half_width <= 0 or admissible.shape[0] < 2:
+def ramp_envelope(admissible: np.ndarray, width: float) -> np.ndarray:
+    """The largest curve ``min_s (admissible_s + smootherstep(|t - s| / width))``: below ``admissible``
+    everywhere, rising from each low frame to full scale over ``width`` frames. (T,) -> (T,)"""
+    out = np.asarray(admissible, dtype=np.float64).copy()
+    for d in range(1, min(int(np.ceil(width)), out.shape[0] - 1) + 1):
+        rise = float(smootherstep(np.float64(d / width)))
+        np.minimum(out[d:], admissible[:-d] + rise, out=out[d:])
+        np.minimum(out[:-d], admissible[d:] + rise, out=out[:-d])
+    return out
+
+
+def smooth_scales(admissible: np.ndarray, width: float, cuts: np.ndarray | None = None) -> np.ndarray:
+    """Scales that change smoothly over time and never exceed ``admissible``: its :func:`ramp_envelope` over
+    ``width`` frames. ``cuts`` (T - 1,) bool: the curve may step between frames t and t + 1 where ``cuts[t]``;
+    each piece between cuts is made smooth on its own. (T,) -> (T,)"""
+    admissible = np.asarray(admissible, dtype=np.float64)
+    if width <= 1.0 or admissible.shape[0] < 2:
         return admissible.copy()
     if cuts is not None and np.any(cuts):
         edges = np.concatenate([[0], np.flatnonzero(cuts) + 1, [admissible.shape[0]]])
-        return np.concatenate([smooth_scales(admissible[a:b], half_width) for a, b in zip(edges[:-1], edges[1:])])
-    slope = 1.0 / (half_width + 1)
-    soft = gaussian_filter1d(_envelope(admissible, slope), half_width / 2.0, mode="nearest", truncate=3.0)
-    return _envelope(np.minimum(soft, admissible), slope)
+        return np.concatenate([ramp_envelope(admissible[a:b], width) for a, b in zip(edges[:-1], edges[1:])])
+    return ramp_envelope(admissible, width)
+
+
+def allowed_over(pairs, slack: int, share: float):
+    """How many more penalised pairs than its input frame a frame with ``pairs`` pairs may keep:
+    ``max(slack, floor(share * pairs))``. int or (T,) -> same"""
+    return np.maximum(int(slack), np.floor(float(share) * np.asarray(pairs)).astype(np.int64))
+
+
+def within_slack(after, before, settings) -> np.ndarray:
+    """Whether each output frame keeps the guard's promise against its input frame. (T,), (T,) -> (T,) bool"""
+    after = np.asarray(after)
+    return after - allowed_over(after, settings.guard_slack, settings.guard_share) <= np.asarray(before)
 
 
 def _distance_to(frames: np.ndarray, nt: int) -> np.ndarray:
@@ -100,21 +124,31 @@ class ClipGuard:
     Args:
         solver: the :class:`~.window.WindowSolver` after :meth:`run` (its counter, input counts, detections).
         increments: every frame's correction ``C_t`` at scale 1. (T, n, 3)
-        half_width: the scale curve's ramp, in frames (0: each frame its own admissible scale).
+        width: the scale curve's ramp, in frames (1 or less: each frame its own admissible scale).
         breaks: cut the curve instead of giving a frame back for a neighbour's ramp (module docstring).
+        slack, share: a frame passes with ``n`` penalised pairs when ``n - max(slack, floor(share * n))`` is no
+            more than its input's (0, 0: never more than the input).
     """
 
-    def __init__(self, solver, increments: np.ndarray, half_width: int, breaks: bool = True) -> None:
+    def __init__(self, solver, increments: np.ndarray, width: float, breaks: bool = False, slack: int = 0,
+                 share: float = 0.0) -> None:
         self.solver = solver
         self.increments = increments
-        self.half_width = int(half_width)
+        self.width = float(width)
         self.breaks = bool(breaks)
+        self.slack = int(slack)
+        self.share = float(share)
         nt = increments.shape[0]
         self.passed: list[dict[float, tuple[int, float]]] = [{} for _ in range(nt)]
         self.failed: list[set[float]] = [set() for _ in range(nt)]
 
+    def allowed_over(self, n: int) -> int:
+        """How many more penalised pairs than its input a frame with ``n`` may have."""
+        return int(allowed_over(n, self.slack, self.share))
+
     def check(self, t: int, scale: float) -> bool:
-        """Whether frame ``t`` at ``scale`` has no more penalised pairs than the input frame (detects once)."""
+        """Whether frame ``t`` at ``scale`` has no more penalised pairs than the input frame, up to the slack
+        (detects once)."""
         for s in self.passed[t]:
             if abs(s - scale) < _SAME:
                 return True
@@ -123,7 +157,8 @@ class ClipGuard:
         solver = self.solver
         n, fie = solver.counter.count(t, solver.counter.rotations(t, scale * self.increments[t]))
         solver.detections[t] += 1
-        if n == 0 or solver.input_has_at_least(t, n):
+        over = self.allowed_over(n)
+        if n <= over or solver.input_has_at_least(t, n - over):
             self.passed[t][scale] = (n, fie)
             return True
         self.failed[t].add(scale)
@@ -155,8 +190,8 @@ class ClipGuard:
         top = np.array([self.admissible(t) for t in range(nt)])
         cuts = np.zeros(max(nt - 1, 0), dtype=bool)
         # Frames a cut may protect: those farther than the ramp's width from every frame given back on its own.
-        far = _distance_to(np.flatnonzero(top == 0.0), nt) > self.half_width
-        scale = smooth_scales(top, self.half_width, cuts)
+        far = _distance_to(np.flatnonzero(top == 0.0), nt) > self.width
+        scale = smooth_scales(top, self.width, cuts)
         for _ in range(MAX_ROUNDS):
             lowered = False
             for t in np.flatnonzero(scale > 0).tolist():
@@ -169,7 +204,7 @@ class ClipGuard:
                 top[t] = lower
             if not lowered:
                 break
-            scale = smooth_scales(top, self.half_width, cuts)
+            scale = smooth_scales(top, self.width, cuts)
         kept = np.full(nt, KEPT_INPUT, dtype=np.int64)
         count = np.zeros(nt, dtype=np.int64)
         fie = np.zeros(nt)

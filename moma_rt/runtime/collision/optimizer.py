@@ -22,6 +22,8 @@ import numpy as np
 from ...character import Character
 from ...errors import InvalidDataError
 from ...motion import Motion
+from ... import quat
+from ..metrics import mean_jerk
 from ._blas import single_thread_blas
 from .detect import CollisionModel
 from .parts import default_variable_joints
@@ -169,12 +171,62 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
 
 def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
     """Every frame's increments, kept code and counts: the key frames' solved increments smoothed over time,
-    interpolated in between, and scaled by the clip's guard (:mod:`.guard`). -> (T, n, 3), (T,), (T,), (T,)"""
-    key_inc = smooth_increments(solver.solved, settings.smooth_frames)
-    increments = frame_increments(solver.keys, key_inc, nt)
+    interpolated in between, and scaled by the clip's guard (:mod:`.guard`). -> (T, n, 3), (T,), (T,), (T,)
+
+    The Gaussian's width is the narrowest whose whole correction stays within the jerk budget
+    (:func:`_smoothing_choice`). The guard can undo that: a wider correction reaches frames that then have
+    to be scaled down, and the ramps are jerk too. So when a wider width was chosen and its guarded output
+    is over the budget, the narrowest width is guarded as well, and the smoother of the two outputs kept."""
     step = int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
-    half_width = int(round(settings.fallback_frames * step))
-    return ClipGuard(solver, increments, half_width, breaks=settings.ramp_breaks).run()
+
+    def guarded(increments):
+        return ClipGuard(solver, increments, settings.ramp_width(step), breaks=settings.ramp_breaks,
+                         slack=settings.guard_slack, share=settings.guard_share).run()
+
+    chosen, narrowest, budget = _smoothing_choice(solver, nt, settings)
+    out = guarded(chosen)
+    if narrowest is None:
+        return out
+    jerk = _jerk_with(solver, out[0])
+    if jerk <= budget:
+        return out
+    other = guarded(narrowest)
+    return other if _jerk_with(solver, other[0]) < jerk else out
+
+
+def _jerk_with(solver: WindowSolver, increments: np.ndarray) -> float:
+    """Mean joint jerk (heights per frame cubed) of the input with ``increments`` (T, n, 3) applied."""
+    motion, counter = solver.counter.motion, solver.counter
+    rot = motion.rotations.copy()
+    rot[:, counter.variable] = quat.mul(motion.rotations[:, counter.variable], quat.from_rotvec(increments))
+    return mean_jerk(motion.skeleton.fk(rot, motion.root_positions, counter.translations)[1] * counter.scale, 1.0)
+
+
+def _smoothing_choice(solver: WindowSolver, nt: int, settings: OptimizerSettings):
+    """Every frame's increments at scale 1 under the narrowest of the Gaussians ``settings.smoothing_widths()``
+    (key frames) whose output adds at most ``jerk_budget`` to the input's jerk (the widest when none does).
+
+    A slow clip has little jerk of its own, so a correction that is smooth enough for a fast one shows there
+    as a tremor; the width adapts to the clip instead of one width for all. The test is the joint positions'
+    jerk of the input with the whole correction (no detection).
+
+    Returns:
+        the chosen increments (T, n, 3); those of the narrowest width when another was chosen, else None;
+        the budget (heights per frame cubed).
+    """
+    widths = settings.smoothing_widths()
+    solved = solver.solved
+    if nt < 4 or not np.any(solved):
+        return frame_increments(solver.keys, smooth_increments(solved, widths[0]), nt), None, np.inf
+    budget = settings.jerk_budget * mean_jerk(solver.base_pos, 1.0)
+    narrowest = None
+    for i, sd in enumerate(widths):
+        increments = frame_increments(solver.keys, smooth_increments(solved, sd), nt)
+        if i == len(widths) - 1 or _jerk_with(solver, increments) <= budget:
+            return increments, narrowest, budget
+        if narrowest is None:
+            narrowest = increments
+    raise AssertionError("unreachable")
 
 
 def window_objective_at(motion: Motion, character: Character, first: int, length: int = 1, *,

@@ -42,12 +42,21 @@ class OptimizerSettings:
         freeze_planted_legs: the variable joints between the root and a planted foot keep the input's
             rotation in that frame (a hand against a thigh moves the arm, not the standing leg).
         smooth_frames: standard deviation, in key frames, of a Gaussian over time applied to the solved
-            increments before the guard (0 turns it off).
-        fallback_frames: where the guard must scale a frame's correction down, its neighbours within this
-            many key frames are scaled down with it, over a smooth ramp (0: each frame on its own).
+            increments before the guard (0 turns it off); the narrowest it may be.
+        max_smooth_frames, jerk_budget: the Gaussian is widened (``smooth_frames`` times 1, 1.5, 2, 3, up to
+            ``max_smooth_frames``) until the input with the whole correction has at most ``jerk_budget`` times
+            the input's joint jerk; the widest when none does (``max_smooth_frames`` at or below
+            ``smooth_frames``: one width, as before round 7).
+        fallback_frames: where the guard must scale a frame's correction down, its neighbours are scaled
+            down with it over a smooth ramp that reaches the full correction ``2 (fallback_frames + 1)`` key
+            frames away (0: each frame on its own).
         ramp_breaks: where a ramp would give a frame back as the input only because of its neighbour (its
             correction is worse than the input at every scale in between), cut the ramp there instead: a
-            step in the motion, rather than a clip given back whole (``guard.py``).
+            step in the motion, rather than a clip given back whole (``guard.py``). Off by default (round 7):
+            the steps were most of the jerk on cloth.
+        guard_slack, guard_share: a frame keeps a correction with ``n`` penalised pairs when ``n - max(
+            guard_slack, floor(guard_share * n))`` is no more than the input frame's (0 and 0: never more
+            pairs than the input, the strict guard of rounds 4-6).
         temporal: False solves every key frame on its own (``window`` 1, no overlap, no Gaussian), warm
             started from the frame before; the velocity and acceleration terms then tie it to the two frames
             committed before it only (causal), and the guard scales each frame on its own (no
@@ -74,8 +83,12 @@ class OptimizerSettings:
     contact_height: float = 0.03
     freeze_planted_legs: bool = True
     smooth_frames: float = 3.0  # round 6: 2 -> 3
-    fallback_frames: float = 2.0
-    ramp_breaks: bool = True
+    max_smooth_frames: float = 9.0  # round 7
+    jerk_budget: float = 1.05  # round 7
+    fallback_frames: float = 4.0  # round 7: 2 -> 4 (a smootherstep ramp over 10 key frames)
+    ramp_breaks: bool = False  # round 7: True -> False (docs/collision.md)
+    guard_slack: int = 2  # round 7: 0 -> 2
+    guard_share: float = 0.1  # round 7: 0 -> 0.1
     temporal: bool = True
     measure: bool = True
 
@@ -93,7 +106,7 @@ class OptimizerSettings:
             if not getattr(self, name) > 0:
                 raise bad(name, "positive")
         for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height", "smooth_frames",
-                     "fallback_frames"):
+                     "max_smooth_frames", "fallback_frames"):
             if not getattr(self, name) >= 0:
                 raise bad(name, "0 or more")
         if self.reach is not None and not self.reach > 0:
@@ -101,7 +114,11 @@ class OptimizerSettings:
         for name in ("max_iter", "window"):
             if int(getattr(self, name)) < 1:
                 raise bad(name, "1 or more")
-        for name in ("redetect", "pair_tolerance"):
+        if not self.jerk_budget >= 1.0:
+            raise bad("jerk_budget", "1 or more")
+        if not 0.0 <= self.guard_share < 1.0:
+            raise bad("guard_share", "in [0, 1)")
+        for name in ("redetect", "pair_tolerance", "guard_slack"):
             if int(getattr(self, name)) < 0:
                 raise bad(name, "0 or more")
         if not 0 <= int(self.overlap) < int(self.window):
@@ -121,7 +138,17 @@ class OptimizerSettings:
         """The settings the window solver runs with: these, or with ``temporal`` off the per-frame ones."""
         if self.temporal:
             return self
-        return replace(self, window=1, overlap=0, smooth_frames=0.0, fallback_frames=0.0)
+        return replace(self, window=1, overlap=0, smooth_frames=0.0, max_smooth_frames=0.0, fallback_frames=0.0)
+
+    def smoothing_widths(self) -> tuple[float, ...]:
+        """The Gaussians' widths over time the optimizer may choose from, narrowest first (key frames)."""
+        if self.smooth_frames <= 0 or self.max_smooth_frames <= self.smooth_frames:
+            return (self.smooth_frames,)
+        return tuple(sorted({min(self.smooth_frames * f, self.max_smooth_frames) for f in (1.0, 1.5, 2.0, 3.0)}))
+
+    def ramp_width(self, step: int = 1) -> float:
+        """The guard's ramp, in frames, for solved frames ``step`` frames apart (0: no ramp)."""
+        return 2.0 * (self.fallback_frames + 1.0) * step if self.fallback_frames > 0 else 0.0
 
     def step(self, fps: float) -> int:
         """Frames between solved frames for a clip at ``fps``."""
