@@ -157,3 +157,38 @@ def test_the_slack_lets_a_frame_keep_a_correction_that_grazes_a_few_more_faces()
     assert np.all(kept == KEPT_SOLVED)
     tight, kept, _, _ = _run(pairs, inputs, inc, width=6, slack=1)
     assert kept[10] == KEPT_INPUT
+
+
+def test_a_clip_the_slack_would_make_worse_is_guarded_again_without_it():
+    from moma_rt.runtime.collision import OptimizerSettings
+    from moma_rt.runtime.collision.optimizer import _guarded
+
+    nt = 20
+    inc = np.ones((nt, 1, 3))
+
+    def case(clean_gets):
+        inputs = np.where(np.arange(nt) == 10, 3, 0)
+        # Frame 10 collides (3 pairs) and its correction removes one; the clean frames near it graze ``clean_gets``.
+        pairs = lambda t, a: (2 if a > 0 else 3) if t == 10 else (clean_gets if a > 0 and 6 <= t <= 14 else 0)  # noqa: E731
+        solver = _Solver(pairs, inputs, inc)
+        solver.keys = np.arange(nt)
+        solver.input_pairs = lambda t: int(inputs[t])
+        return _guarded(solver, inc, OptimizerSettings())
+
+    # The grazes (8 frames x 1 pair) outweigh the one pair removed: guarded again strictly.
+    delta, kept, count, _ = case(1)
+    assert np.all(count[kept != KEPT_INPUT] <= 3) and count.sum() <= 3
+    assert np.all(count[np.arange(nt) != 10] == 0)
+    # Without grazes the slack's pass stands.
+    delta, kept, count, _ = case(0)
+    assert kept[10] == KEPT_SOLVED and count[10] == 2
+
+
+def test_within_slack_states_the_guards_promise():
+    from moma_rt.runtime.collision import OptimizerSettings
+    from moma_rt.runtime.collision.guard import within_slack
+
+    after, before = np.array([0, 1, 22, 23, 55, 56]), np.array([0, 0, 20, 20, 50, 50])
+    assert within_slack(after, before, OptimizerSettings()).tolist() == [True, True, True, False, True, False]
+    strict = OptimizerSettings(guard_slack=0, guard_share=0.0)
+    assert within_slack(after, before, strict).tolist() == [True, False, False, False, False, False]

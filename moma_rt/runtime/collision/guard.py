@@ -20,7 +20,10 @@ Once every key frame is solved, each output frame ``t`` gets ``a_t * C_t``:
   an unchecked frame takes its largest checked scale below).
 
 So no output frame has more penalised pairs than its input frame (beyond the slack), and a frame that cannot
-keep all of its correction takes its neighbours down with it over a smooth ramp instead of standing out.
+keep all of its correction takes its neighbours down with it over a smooth ramp instead of standing out. The
+slack is per frame; the optimizer keeps the clip's promise (``optimizer._guarded``): where the frames it
+let through would leave the clip with more penalised pairs in all than its input, the clip is guarded again
+without it.
 
 A ramp can only go down as far as its frames pass. Where a correction is worse than the input at every scale
 between 0 and 1 (the limb passes through another part on its way out, as on the Wizard's robe), lowering the
@@ -102,7 +105,9 @@ def allowed_over(pairs, slack: int, share: float):
 
 
 def within_slack(after, before, settings) -> np.ndarray:
-    """Whether each output frame keeps the guard's promise against its input frame. (T,), (T,) -> (T,) bool"""
+    """Whether each output frame keeps the guard's promise against its input frame: no more penalised pairs
+    than the input's beyond the slack. (The clip as a whole never has more than its input: the optimizer
+    guards it again without the slack when it would.) (T,), (T,) -> (T,) bool"""
     after = np.asarray(after)
     return after - allowed_over(after, settings.guard_slack, settings.guard_share) <= np.asarray(before)
 

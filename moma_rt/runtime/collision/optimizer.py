@@ -5,10 +5,11 @@
 cubic spline, for sources faster than ``solve_fps``), guards every frame against its input, and reports.
 The objective and the solver are described in :mod:`.window`; the settings in :class:`.OptimizerSettings`.
 
-No output frame has more penalised colliding pairs than the same input frame: a frame keeps its correction
-(smoothed over time) only if it has no more than the input, else part of it, scaled down smoothly over its
-neighbours too (:mod:`.guard`), else it is the input, to the bit (``CollisionReport.kept`` says which). The
-report counts exactly the motion it returns.
+No output frame has more penalised colliding pairs than the same input frame, beyond a slack of
+``max(guard_slack, floor(guard_share * n))`` pairs (2 or 10%; 0 turns it off): a frame keeps its correction
+(smoothed over time, by the narrowest Gaussian within the jerk budget) only if it passes, else part of it,
+scaled down smoothly over its neighbours too (:mod:`.guard`), else it is the input, to the bit
+(``CollisionReport.kept`` says which). The report counts exactly the motion it returns.
 """
 
 from __future__ import annotations
@@ -177,21 +178,34 @@ def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
     (:func:`_smoothing_choice`). The guard can undo that: a wider correction reaches frames that then have
     to be scaled down, and the ramps are jerk too. So when a wider width was chosen and its guarded output
     is over the budget, the narrowest width is guarded as well, and the smoother of the two outputs kept."""
-    step = int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
-
-    def guarded(increments):
-        return ClipGuard(solver, increments, settings.ramp_width(step), breaks=settings.ramp_breaks,
-                         slack=settings.guard_slack, share=settings.guard_share).run()
-
     chosen, narrowest, budget = _smoothing_choice(solver, nt, settings)
-    out = guarded(chosen)
+    out = _guarded(solver, chosen, settings)
     if narrowest is None:
         return out
     jerk = _jerk_with(solver, out[0])
     if jerk <= budget:
         return out
-    other = guarded(narrowest)
+    other = _guarded(solver, narrowest, settings)
     return other if _jerk_with(solver, other[0]) < jerk else out
+
+
+def _guarded(solver: WindowSolver, increments: np.ndarray, settings: OptimizerSettings):
+    """The clip's guard (:class:`~.guard.ClipGuard`) over ``increments`` with the settings' slack; again
+    without it when the frames it let through would leave the clip with more penalised pairs in all than its
+    input (the slack is there for grazes next to what it removes, not to make a clip worse)."""
+    step = int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
+
+    def run(slack: int, share: float):
+        return ClipGuard(solver, increments, settings.ramp_width(step), breaks=settings.ramp_breaks,
+                         slack=slack, share=share).run()
+
+    out = run(settings.guard_slack, settings.guard_share)
+    if settings.guard_slack == 0 and settings.guard_share == 0:
+        return out
+    changed = np.flatnonzero(out[1] != KEPT_INPUT)
+    if out[2][changed].sum() <= sum(solver.input_pairs(int(t)) for t in changed):
+        return out
+    return run(0, 0.0)
 
 
 def _jerk_with(solver: WindowSolver, increments: np.ndarray) -> float:

@@ -34,7 +34,8 @@ class CollisionReport:
         load: ``os.getloadavg()`` at the start, as the timing context.
         kept: what each output frame is: 0 its whole correction (solved, smoothed over time, and between
             solved frames interpolated), 3 part of it (scaled down by the guard, see :mod:`.guard`), 2 the
-            input frame (every scale had more penalised pairs than the input, or none was needed). (T,) int
+            input frame (every scale had more penalised pairs than the input beyond the guard's slack, or none was
+            needed). (T,) int
         settings: the settings the optimizer ran with (``settings.lam`` is the λ used).
     """
 

@@ -20,7 +20,7 @@ at its current increments and held fixed within one L-BFGS-B solve; detection an
 than it started with slid out of its pair set and restarts from its best checked candidate. Windows overlap by
 ``overlap`` frames: those are solved again, warm started, by the next window, and only the others are
 committed, as solved; the guard over the whole clip (:mod:`.guard`) then smooths them over time and scales them
-down smoothly where a frame would have more penalised pairs than its input. The first window's first frame is
+down smoothly where a frame would have more penalised pairs than its input (beyond a slack of a few). The first window's first frame is
 solved alone first (the cold start).
 """
 
@@ -211,6 +211,13 @@ class WindowSolver:
             self.input_count[t] = n
         self._input_lower[t] = max(self._input_lower[t], n)
         return n >= k
+
+    def input_pairs(self, t: int) -> int:
+        """Input frame ``t``'s penalised pairs, counted in full (once)."""
+        if self.input_count[t] < 0:
+            self.input_count[t], self.input_fie[t] = self.counter.count(t, self.counter.motion.rotations[t])
+            self.detections[t] += 1
+        return int(self.input_count[t])
 
     # -- steps --
     def frame_terms(self, k: int) -> FrameTerms:
