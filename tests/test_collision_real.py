@@ -187,3 +187,30 @@ def test_a_solve_that_makes_things_worse_is_undone(data):
     out, rep = optimize_collisions(m, c, model=_model(path), smooth_frames=0)
     # Exactly: a frame left as it was keeps the input's rotations to the bit.
     assert np.all(within_slack(rep.collisions_after, rep.collisions_before, rep.settings))
+
+
+def test_feet_named_by_slot_keep_their_contacts_on_a_rig_of_node_names(data):
+    """CesiumMan's joints are node0..node21: by name it has no feet, so until stop 13 the optimizer kept no
+    foot contact there (P3: Xbot *agree* onto CesiumMan slid 6.2x). The Retargeter passes the rig's foot slots."""
+    from moma_rt.canonical import canonical_rig
+    from moma_rt.runtime import metrics
+    from moma_rt.runtime.retargeter import build_collision_model, foot_joints, variable_joints
+
+    path = str(data / "characters/khronos/CesiumMan.gltf")
+    c = _character(path)
+    rig = canonical_rig(c.skeleton, deform_joints=c)
+    feet = foot_joints(rig)
+    assert c.skeleton.foot_joints().size == 0 and feet.size == 2
+    agree = _motion(str(data / "characters/mixamo/Xbot.glb"), "agree")
+    base = moma_rt.Retargeter().retarget(agree, c, optimize=False).motion
+    model = build_collision_model(c, rig)
+    skate = metrics.foot_skate(base, feet=feet)
+    kept, _ = optimize_collisions(base, c, model=model, variable_joints=variable_joints(rig), foot_joints=feet)
+    by_name, _ = optimize_collisions(base, c, model=model, variable_joints=variable_joints(rig))
+    assert metrics.foot_skate(kept, feet=feet) <= 1.05 * skate
+    assert metrics.foot_skate(by_name, feet=feet) > 1.5 * skate
+    # The Retargeter passes them itself.
+    served = moma_rt.Retargeter().retarget(agree, c).motion
+    assert metrics.foot_skate(served, feet=feet) <= 1.05 * skate
+    with pytest.raises(moma_rt.MomaError, match="foot_joints"):
+        optimize_collisions(base.slice(0, 4), c, model=model, foot_joints=["no such joint"])

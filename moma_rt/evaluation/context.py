@@ -13,7 +13,7 @@ from ..canonical import CanonicalRig
 from ..character import Character
 from ..motion import Motion
 from ..runtime import metrics
-from ..runtime.retargeter import Retargeter, build_collision_model
+from ..runtime.retargeter import Retargeter, build_collision_model, foot_joints
 from .selection import CharacterRef, ClipRef
 
 
@@ -101,15 +101,8 @@ def own_rig_character(ref: ClipRef, motion: Motion, ctx: EvalContext) -> Charact
 
 
 def feet_joints(rig: CanonicalRig) -> np.ndarray:
-    """Foot-skate joints: the toes if the rig has them, else the feet (found by slot, not by name). (k,)"""
-    out = []
-    for side in ("l", "r"):
-        for slot in (f"toe_{side}", f"foot_{side}"):
-            j = rig.mapping.joint_for(slot)
-            if j >= 0:
-                out.append(j)
-                break
-    return np.asarray(out, dtype=np.int64)
+    """Foot-skate joints: the optimizer's own (:func:`~moma_rt.runtime.retargeter.foot_joints`). (k,)"""
+    return foot_joints(rig)
 
 
 def is_finger_slot(slots, s: int) -> bool:

@@ -93,7 +93,7 @@ def run_p3(clips: list[ClipRef], characters: list[CharacterRef], ctx: EvalContex
                                        ("MoMa + vertex opt", moma, "vertex")):
                 t = time.perf_counter()
                 out, rep = optimize_collisions(base, ch, model=cm, lam=lam, method=method, variable_joints=var,
-                                               measure=False)
+                                               foot_joints=feet, measure=False)
                 seconds = time.perf_counter() - t
                 outs[name] = out
                 counts[name], fies[name] = frame_collisions(cm, ch, out)
@@ -198,7 +198,7 @@ def run_lambda_sweep(keep: dict, ctx: EvalContext, lambdas, methods) -> dict:
         for lam in lambdas:
             t = time.perf_counter()
             out, _ = optimize_collisions(keep["moma"], ch, model=cm, lam=float(lam), method=method,
-                                         variable_joints=variable_joints(rig), measure=False)
+                                         variable_joints=variable_joints(rig), foot_joints=feet, measure=False)
             seconds = time.perf_counter() - t
             counts, fie = frame_collisions(cm, ch, out)
             m = _row_metrics(out, ref_motion, rig, fie, feet)

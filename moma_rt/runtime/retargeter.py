@@ -75,6 +75,19 @@ def variable_joints(rig: CanonicalRig) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
+def foot_joints(rig: CanonicalRig) -> np.ndarray:
+    """The feet whose ground contacts the optimizer keeps and foot skate is measured on: each side's toe if
+    the rig has one, else its foot, found by slot (so a rig named node6 / node10 has feet too). (k,)"""
+    out = []
+    for side in ("l", "r"):
+        for slot in (f"toe_{side}", f"foot_{side}"):
+            j = rig.mapping.joint_for(slot)
+            if j >= 0:
+                out.append(j)
+                break
+    return np.asarray(out, dtype=np.int64)
+
+
 def build_collision_model(character: Character, rig: CanonicalRig):
     """A character's collision model as the shape stage uses it: slot-group parts, and contacts of both the
     bind pose and the canonical T-pose never penalised."""
@@ -274,7 +287,7 @@ class Retargeter:
     def _optimize(self, motion: Motion, character: Character, rig: CanonicalRig, settings, options: dict):
         from .collision import optimize_collisions
 
-        kwargs = dict(settings=settings, variable_joints=variable_joints(rig))
+        kwargs = dict(settings=settings, variable_joints=variable_joints(rig), foot_joints=foot_joints(rig))
         kwargs.update(options)
         if not any(k in kwargs for k in ("joint_groups", "rest_pose", "excluded_pairs", "model")):
             kwargs["model"] = self.collision_model(character, rig)

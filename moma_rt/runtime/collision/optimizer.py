@@ -40,8 +40,8 @@ __all__ = ["CollisionReport", "OptimizerSettings", "frame_collisions", "optimize
 
 def optimize_collisions(motion: Motion, character: Character, *, reference: Motion | None = None,
                         settings: OptimizerSettings | None = None, model: CollisionModel | None = None,
-                        variable_joints=None, joint_groups=None, rest_pose=None, excluded_pairs=None,
-                        neighbour_hops: int = 2, rest_margin: float = 0.0,
+                        variable_joints=None, foot_joints=None, joint_groups=None, rest_pose=None,
+                        excluded_pairs=None, neighbour_hops: int = 2, rest_margin: float = 0.0,
                         **options) -> tuple[Motion, CollisionReport]:
     """Remove self-collisions of a skinned character from a motion, staying close to a reference.
 
@@ -55,6 +55,9 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
             neighbour_hops and rest_margin are ignored).
         variable_joints: joint indices or names the optimizer may rotate; default the non-leaf joints that
             are not fingers.
+        foot_joints: joint indices or names of the feet whose ground contacts are kept (the foot term and the
+            planted-leg freeze); default ``Skeleton.foot_joints`` (by name). The Retargeter passes the rig's
+            toe or foot slots (``retargeter.foot_joints``).
         joint_groups, rest_pose, excluded_pairs, neighbour_hops, rest_margin: see :class:`CollisionModel`.
 
     Returns:
@@ -62,7 +65,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
     """
     settings = OptimizerSettings.from_options(settings, **options)
     with single_thread_blas():
-        return _optimize(motion, character, reference, settings, model, variable_joints,
+        return _optimize(motion, character, reference, settings, model, variable_joints, foot_joints,
                          dict(joint_groups=joint_groups, rest_pose=rest_pose, excluded_pairs=excluded_pairs,
                               neighbour_hops=neighbour_hops, rest_margin=rest_margin))
 
@@ -84,14 +87,25 @@ def resolve_variable_joints(skeleton, variable_joints) -> np.ndarray:
     """Variable joint indices, ascending, from indices or names; default :func:`default_variable_joints`."""
     if variable_joints is None:
         return default_variable_joints(skeleton)
+    return _joint_indices(skeleton, variable_joints, "variable_joints")
+
+
+def resolve_foot_joints(skeleton, foot_joints) -> np.ndarray:
+    """Foot joint indices, ascending, from indices or names; default ``Skeleton.foot_joints``."""
+    if foot_joints is None:
+        return skeleton.foot_joints()
+    return _joint_indices(skeleton, foot_joints, "foot_joints")
+
+
+def _joint_indices(skeleton, joints, what: str) -> np.ndarray:
     try:
-        variable = np.unique(np.array([skeleton.index(v) if isinstance(v, str) else int(v)
-                                       for v in variable_joints], dtype=np.int64))
+        out = np.unique(np.array([skeleton.index(v) if isinstance(v, str) else int(v) for v in joints],
+                                 dtype=np.int64))
     except KeyError as exc:
-        raise InvalidDataError(f"variable_joints: {exc.args[0]}") from None
-    if variable.size and (variable.min() < 0 or variable.max() >= skeleton.num_joints):
-        raise InvalidDataError(f"variable_joints name joints outside 0..{skeleton.num_joints - 1}")
-    return variable
+        raise InvalidDataError(f"{what}: {exc.args[0]}") from None
+    if out.size and (out.min() < 0 or out.max() >= skeleton.num_joints):
+        raise InvalidDataError(f"{what} name joints outside 0..{skeleton.num_joints - 1}")
+    return out
 
 
 def make_objective(model: CollisionModel, variable: np.ndarray, settings: OptimizerSettings):
@@ -101,40 +115,41 @@ def make_objective(model: CollisionModel, variable: np.ndarray, settings: Optimi
     return VertexObjective(model, settings.sigma, variable)
 
 
-def planted_feet(motion: Motion, height: float, contact_height: float) -> np.ndarray:
-    """(T, J) bool: foot joints (``Skeleton.foot_joints``) within ``contact_height`` heights of their lowest
-    point in the clip (the definition ``metrics.foot_skate`` uses)."""
+def planted_feet(motion: Motion, height: float, contact_height: float, feet: np.ndarray | None = None) -> np.ndarray:
+    """(T, J) bool: the foot joints (default ``Skeleton.foot_joints``) within ``contact_height`` heights of
+    their lowest point in the clip (the definition ``metrics.foot_skate`` uses)."""
     pos = motion.fk()[1]
     out = np.zeros(pos.shape[:2], dtype=bool)
-    feet = motion.skeleton.foot_joints()
+    feet = motion.skeleton.foot_joints() if feet is None else np.asarray(feet, dtype=np.int64)
     if feet.size:
         up = pos[:, feet, 1] / height
         out[:, feet] = (up - up.min(axis=0, keepdims=True)) < contact_height
     return out
 
 
-def _solver(motion, character, reference, settings, model, variable, keys) -> WindowSolver:
+def _solver(motion, character, reference, settings, model, variable, keys, feet=None) -> WindowSolver:
     counter = FrameCounter(model, character, motion, variable)
     base_pos = motion.fk()[1]
     ref_pos = reference.fk()[1]
     # Root-aligned reference: the reference's pose moved onto the motion's root.
     target = (ref_pos - ref_pos[:, :1] + base_pos[:, :1]) * counter.scale
-    planted = planted_feet(motion, model.height, settings.contact_height)
+    planted = planted_feet(motion, model.height, settings.contact_height, feet)
     return WindowSolver(counter, make_objective(model, variable, settings), target, planted, keys,
                         settings.solved())
 
 
-def _optimize(motion, character, reference, settings: OptimizerSettings, model, variable_joints,
+def _optimize(motion, character, reference, settings: OptimizerSettings, model, variable_joints, foot_joints,
               model_options: dict) -> tuple[Motion, CollisionReport]:
     reference = _checked_inputs(motion, character, reference)
     load = os.getloadavg()
     if model is None:
         model = CollisionModel(character, **model_options)
     variable = resolve_variable_joints(character.skeleton, variable_joints)
+    feet = resolve_foot_joints(character.skeleton, foot_joints)
     nt = motion.num_frames
     step = settings.step(motion.fps)
     keys = np.unique(np.concatenate([np.arange(0, nt, step), [nt - 1]])).astype(np.int64)
-    solver = _solver(motion, character, reference, settings, model, variable, keys)
+    solver = _solver(motion, character, reference, settings, model, variable, keys, feet)
     solver.run()
     start = time.perf_counter()
     delta, kept, after, fie_a = _all_frames(solver, nt, settings.solved())
