@@ -24,7 +24,6 @@ from ...character import Character
 from ...errors import InvalidDataError
 from ...motion import Motion
 from ... import quat
-from ..metrics import mean_jerk
 from ._blas import single_thread_blas
 from .detect import CollisionModel
 from .parts import default_variable_joints
@@ -228,7 +227,13 @@ def _jerk_with(solver: WindowSolver, increments: np.ndarray) -> float:
     motion, counter = solver.counter.motion, solver.counter
     rot = motion.rotations.copy()
     rot[:, counter.variable] = quat.mul(motion.rotations[:, counter.variable], quat.from_rotvec(increments))
-    return mean_jerk(motion.skeleton.fk(rot, motion.root_positions, counter.translations)[1] * counter.scale, 1.0)
+    return _frame_jerk(motion.skeleton.fk(rot, motion.root_positions, counter.translations)[1] * counter.scale)
+
+
+def _frame_jerk(positions: np.ndarray) -> float:
+    """Mean norm of the third difference over frames (``metrics.mean_jerk`` at 1 fps; metrics imports this
+    package, so not from there). (T, J, 3) with T >= 4 -> float"""
+    return float(np.mean(np.linalg.norm(np.diff(positions, n=3, axis=0), axis=-1)))
 
 
 def _smoothing_choice(solver: WindowSolver, nt: int, settings: OptimizerSettings):
@@ -247,7 +252,7 @@ def _smoothing_choice(solver: WindowSolver, nt: int, settings: OptimizerSettings
     solved = solver.solved
     if nt < 4 or not np.any(solved):
         return frame_increments(solver.keys, smooth_increments(solved, widths[0]), nt), None, np.inf
-    budget = settings.jerk_budget * mean_jerk(solver.base_pos, 1.0)
+    budget = settings.jerk_budget * _frame_jerk(solver.base_pos)
     narrowest = None
     for i, sd in enumerate(widths):
         increments = frame_increments(solver.keys, smooth_increments(solved, sd), nt)
