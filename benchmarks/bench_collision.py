@@ -275,24 +275,25 @@ def plot(sweep, rows, out_dir: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from moma_rt.evaluation.plots import place_labels
+
     written = []
     fig, ax = plt.subplots(figsize=(5.5, 4.0))
+    labels = []
     for method, marker, side in (("face", "o", 1), ("vertex", "s", -1)):
         pts = [p for p in sweep["points"] if p["method"] == method]
         if not pts:
             continue
         ax.plot([p["fie_after"] for p in pts], [p["mse_vs_input"] for p in pts], marker=marker, label=method)
-        for i, p in enumerate(pts):
-            # Labels alternate above and below their point, face to the right, vertex to the left, so
-            # neighbouring points do not overlap.
-            dy = 6 if i % 2 == 0 else -12
-            ax.annotate(f"λ={p['lam']:.1f}", (p["fie_after"], p["mse_vs_input"]), textcoords="offset points",
-                        xytext=(6 * side, dy), ha="left" if side > 0 else "right", fontsize=7)
+        labels += [((p["fie_after"], p["mse_vs_input"]), f"λ={p['lam']:.1f}", f"C{0 if side > 0 else 1}")
+                   for p in pts]
     ax.set_xlabel("FIE after (% of faces)")
     ax.set_ylabel("MSE vs input (height-normalised)")
     ax.set_title(f"lambda sweep, {sweep['case']}", fontsize=9)
     ax.legend()
     fig.tight_layout()
+    # Each label where it overlaps no other label and no marker (the plot moma-eval draws uses the same).
+    place_labels(ax, labels, [xy for xy, _, _ in labels])
     path = out_dir / "collision_lambda.png"
     fig.savefig(path, dpi=120)
     plt.close(fig)
