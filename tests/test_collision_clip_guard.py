@@ -173,6 +173,7 @@ def test_a_clip_the_slack_would_make_worse_is_guarded_again_without_it():
         solver = _Solver(pairs, inputs, inc)
         solver.keys = np.arange(nt)
         solver.input_pairs = lambda t: int(inputs[t])
+        solver.input_pairs_at_least = lambda t: 0  # nothing known: the full counts decide
         return _guarded(solver, inc, OptimizerSettings())
 
     # The grazes (8 frames x 1 pair) outweigh the one pair removed: guarded again strictly.

@@ -216,8 +216,12 @@ def _guarded(solver: WindowSolver, increments: np.ndarray, settings: OptimizerSe
     out = run(settings.guard_slack, settings.guard_share)
     if settings.guard_slack == 0 and settings.guard_share == 0:
         return out
-    changed = np.flatnonzero(out[1] != KEPT_INPUT)
-    if out[2][changed].sum() <= sum(solver.input_pairs(int(t)) for t in changed):
+    changed = np.flatnonzero(out[1] != KEPT_INPUT).tolist()
+    after = int(out[2][changed].sum())
+    # What is known of the input already (counts or lower bounds) usually settles it without a detection.
+    if after <= sum(solver.input_pairs_at_least(t) for t in changed):
+        return out
+    if after <= sum(solver.input_pairs(t) for t in changed):
         return out
     return run(0, 0.0)
 

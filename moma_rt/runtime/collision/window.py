@@ -212,6 +212,11 @@ class WindowSolver:
         self._input_lower[t] = max(self._input_lower[t], n)
         return n >= k
 
+    def input_pairs_at_least(self, t: int) -> int:
+        """What is known of input frame ``t``'s penalised pairs without a detection: its count, or a lower
+        bound."""
+        return int(self.input_count[t]) if self.input_count[t] >= 0 else int(self._input_lower[t])
+
     def input_pairs(self, t: int) -> int:
         """Input frame ``t``'s penalised pairs, counted in full (once)."""
         if self.input_count[t] < 0:
