@@ -151,7 +151,8 @@ def _smoothing_case(chain, noise: float):
     counter = FrameCounter(CollisionModel(chain), chain, m, variable)
     rng = np.random.default_rng(3)
     solved = 0.1 + noise * rng.standard_normal((40, 2, 3))
-    return SimpleNamespace(counter=counter, keys=np.arange(40), solved=solved, base_pos=m.fk()[1] * counter.scale)
+    return SimpleNamespace(counter=counter, keys=np.arange(40), solved=solved, base_pos=m.fk()[1] * counter.scale,
+                           frozen=np.zeros((40, 2), dtype=bool))
 
 
 def test_the_smoothing_widens_until_the_correction_adds_no_more_than_the_jerk_budget(chain):
@@ -185,3 +186,19 @@ def test_settings_reject_a_jerk_budget_below_one_and_a_bad_share():
         OptimizerSettings(guard_slack=-1)
     assert OptimizerSettings(temporal=False).solved().smoothing_widths() == (0.0,)
     assert OptimizerSettings().smoothing_widths() == (3.0, 4.5, 6.0, 9.0)
+
+
+def test_the_legs_of_planted_feet_get_no_correction_after_the_smoothing(chain):
+    from moma_rt.runtime.collision import OptimizerSettings
+    from moma_rt.runtime.collision.optimizer import _smoothing_choice
+
+    solver = _smoothing_case(chain, 0.0)
+    solver.frozen = np.zeros((40, 2), dtype=bool)
+    solver.frozen[15:25, 0] = True  # joint 1 is a leg whose foot is planted in frames 15-24
+    increments = _smoothing_choice(solver, 40, OptimizerSettings())[0]
+    assert np.all(increments[15:25, 0] == 0.0)
+    assert np.allclose(increments[:, 1], 0.1) and np.allclose(increments[:5, 0], 0.1)
+    # Into the plant over a ramp without a step: the third difference stays small.
+    leg = increments[:, 0, 0]
+    assert np.all(np.diff(leg[5:16]) <= 1e-12) and np.abs(np.diff(leg, 3)).max() < 0.05
+    assert OptimizerSettings(temporal=False).solved().plant_ramp_frames == 0.0

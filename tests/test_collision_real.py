@@ -214,3 +214,34 @@ def test_feet_named_by_slot_keep_their_contacts_on_a_rig_of_node_names(data):
     assert metrics.foot_skate(served, feet=feet) <= 1.05 * skate
     with pytest.raises(moma_rt.MomaError, match="foot_joints"):
         optimize_collisions(base.slice(0, 4), c, model=model, foot_joints=["no such joint"])
+
+
+def test_smoothing_over_time_does_not_slide_a_planted_foot(data):
+    """The Gaussian over time carried the legs' corrections into frames where the foot is planted (P3, round
+    7 before the plant ramp: Fox *Run* onto CesiumMan 1.10x foot skate). The legs now come back to the input
+    in planted frames over a smooth ramp: there, the leg joints keep the input's rotations."""
+    from moma_rt.canonical import canonical_rig
+    from moma_rt.runtime import metrics
+    from moma_rt.runtime.collision.optimizer import planted_feet
+    from moma_rt.runtime.retargeter import foot_joints, variable_joints
+
+    path = str(data / "characters/khronos/CesiumMan.gltf")
+    c = _character(path)
+    rig = canonical_rig(c.skeleton, deform_joints=c)
+    feet = foot_joints(rig)
+    run = _motion(str(data / "characters/khronos/Fox.glb"), "Run")
+    rt = moma_rt.Retargeter()
+    base = rt.retarget(run, c, optimize=False).motion
+    served = rt.retarget(run, c).motion
+    assert not np.allclose(served.rotations, base.rotations)
+    assert metrics.foot_skate(served, feet=feet) <= 1.02 * metrics.foot_skate(base, feet=feet)
+    planted = planted_feet(base, c.skeleton.height(), 0.03, feet)
+    variable = set(variable_joints(rig).tolist())
+    checked = 0
+    for f in feet.tolist():
+        leg = [j for j in c.skeleton.ancestors(f) if j in variable]
+        frames = np.flatnonzero(planted[:, f])
+        assert leg and frames.size
+        assert np.allclose(np.abs(np.sum(served.rotations[frames][:, leg] * base.rotations[frames][:, leg], -1)), 1.0)
+        checked += frames.size
+    assert checked >= 6

@@ -28,7 +28,7 @@ from ._blas import single_thread_blas
 from .detect import CollisionModel
 from .parts import default_variable_joints
 from .penalty import FaceObjective
-from .guard import ClipGuard, frame_increments, smooth_increments
+from .guard import ClipGuard, frame_increments, ramp_envelope, smooth_increments
 from .report import KEPT_INPUT, CollisionReport, FrameCounter, frame_collisions
 from .settings import OptimizerSettings
 from .vertex_baseline import VertexObjective
@@ -226,6 +226,17 @@ def _guarded(solver: WindowSolver, increments: np.ndarray, settings: OptimizerSe
     return run(0, 0.0)
 
 
+def _planted_leg_mask(frozen: np.ndarray, width: float) -> np.ndarray:
+    """(T, n, 1): 0 on the leg joints of planted feet (``WindowSolver.frozen``, (T, n)), rising to 1 over
+    ``width`` frames on a smootherstep (:func:`~.guard.ramp_envelope`). The solver holds those joints, but
+    the Gaussian over time would carry the legs' corrections of the frames around into the planted ones,
+    and the feet would slide (P3: Fox *Run* onto CesiumMan 1.10x, Bandai walk onto girl 1.09x)."""
+    free = (~np.asarray(frozen, dtype=bool)).astype(np.float64)
+    if free.size == 0 or free.all():
+        return free[..., None]
+    return ramp_envelope(free, width)[..., None] if width > 1.0 else free[..., None]
+
+
 def _jerk_with(solver: WindowSolver, increments: np.ndarray) -> float:
     """Mean joint jerk (heights per frame cubed) of the input with ``increments`` (T, n, 3) applied."""
     motion, counter = solver.counter.motion, solver.counter
@@ -254,12 +265,18 @@ def _smoothing_choice(solver: WindowSolver, nt: int, settings: OptimizerSettings
     """
     widths = settings.smoothing_widths()
     solved = solver.solved
+    step = int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
+    legs = _planted_leg_mask(solver.frozen, settings.plant_ramp_frames * step)
+
+    def smoothed(sd: float) -> np.ndarray:
+        return frame_increments(solver.keys, smooth_increments(solved, sd), nt) * legs
+
     if nt < 4 or not np.any(solved):
-        return frame_increments(solver.keys, smooth_increments(solved, widths[0]), nt), None, np.inf
+        return smoothed(widths[0]), None, np.inf
     budget = settings.jerk_budget * _frame_jerk(solver.base_pos)
     narrowest = None
     for i, sd in enumerate(widths):
-        increments = frame_increments(solver.keys, smooth_increments(solved, sd), nt)
+        increments = smoothed(sd)
         if i == len(widths) - 1 or _jerk_with(solver, increments) <= budget:
             return increments, narrowest, budget
         if narrowest is None:

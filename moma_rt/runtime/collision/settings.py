@@ -41,6 +41,9 @@ class OptimizerSettings:
         contact_height: the foot-contact threshold.
         freeze_planted_legs: the variable joints between the root and a planted foot keep the input's
             rotation in that frame (a hand against a thigh moves the arm, not the standing leg).
+        plant_ramp_frames: after the Gaussian over time, those joints' corrections are brought back to 0
+            in the planted frames over a smootherstep ramp of this many key frames (round 7), so the
+            smoothing does not slide a planted foot.
         smooth_frames: standard deviation, in key frames, of a Gaussian over time applied to the solved
             increments before the guard (0 turns it off); the narrowest it may be.
         max_smooth_frames, jerk_budget: the Gaussian is widened (``smooth_frames`` times 1, 1.5, 2, 3, up to
@@ -82,6 +85,7 @@ class OptimizerSettings:
     foot_weight: float = 50.0
     contact_height: float = 0.03
     freeze_planted_legs: bool = True
+    plant_ramp_frames: float = 6.0  # round 7
     smooth_frames: float = 3.0  # round 6: 2 -> 3
     max_smooth_frames: float = 9.0  # round 7
     jerk_budget: float = 1.05  # round 7
@@ -106,7 +110,7 @@ class OptimizerSettings:
             if not getattr(self, name) > 0:
                 raise bad(name, "positive")
         for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height", "smooth_frames",
-                     "max_smooth_frames", "fallback_frames"):
+                     "max_smooth_frames", "fallback_frames", "plant_ramp_frames"):
             if not getattr(self, name) >= 0:
                 raise bad(name, "0 or more")
         if self.reach is not None and not self.reach > 0:
@@ -138,7 +142,8 @@ class OptimizerSettings:
         """The settings the window solver runs with: these, or with ``temporal`` off the per-frame ones."""
         if self.temporal:
             return self
-        return replace(self, window=1, overlap=0, smooth_frames=0.0, max_smooth_frames=0.0, fallback_frames=0.0)
+        return replace(self, window=1, overlap=0, smooth_frames=0.0, max_smooth_frames=0.0, fallback_frames=0.0,
+                       plant_ramp_frames=0.0)
 
     def smoothing_widths(self) -> tuple[float, ...]:
         """The Gaussians' widths over time the optimizer may choose from, narrowest first (key frames)."""
