@@ -88,7 +88,7 @@ class OptimizerSettings:
     plant_ramp_frames: float = 6.0  # round 7
     smooth_frames: float = 3.0  # round 6: 2 -> 3
     max_smooth_frames: float = 9.0  # round 7
-    jerk_budget: float = 1.05  # round 7
+    jerk_budget: float = 1.02  # round 7 (1.05 first: docs/collision.md)
     fallback_frames: float = 4.0  # round 7: 2 -> 4 (a smootherstep ramp over 10 key frames)
     ramp_breaks: bool = False  # round 7: True -> False (docs/collision.md)
     guard_slack: int = 2  # round 7: 0 -> 2
