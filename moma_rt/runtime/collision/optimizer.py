@@ -207,10 +207,10 @@ def _guarded(solver: WindowSolver, increments: np.ndarray, settings: OptimizerSe
     """The clip's guard (:class:`~.guard.ClipGuard`) over ``increments`` with the settings' slack; again
     without it when the frames it let through would leave the clip with more penalised pairs in all than its
     input (the slack is there for grazes next to what it removes, not to make a clip worse)."""
-    step = int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
+    width = settings.ramp_width(_key_step(solver))
 
     def run(slack: int, share: float):
-        return ClipGuard(solver, increments, settings.ramp_width(step), breaks=settings.ramp_breaks,
+        return ClipGuard(solver, increments, width, breaks=settings.ramp_breaks,
                          slack=slack, share=share).run()
 
     out = run(settings.guard_slack, settings.guard_share)
@@ -224,6 +224,11 @@ def _guarded(solver: WindowSolver, increments: np.ndarray, settings: OptimizerSe
     if after <= sum(solver.input_pairs(t) for t in changed):
         return out
     return run(0, 0.0)
+
+
+def _key_step(solver: WindowSolver) -> int:
+    """Frames between solved frames (1 unless the source is faster than ``solve_fps``)."""
+    return int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
 
 
 def _planted_leg_mask(frozen: np.ndarray, width: float) -> np.ndarray:
@@ -265,8 +270,7 @@ def _smoothing_choice(solver: WindowSolver, nt: int, settings: OptimizerSettings
     """
     widths = settings.smoothing_widths()
     solved = solver.solved
-    step = int(solver.keys[1] - solver.keys[0]) if solver.keys.shape[0] > 1 else 1
-    legs = _planted_leg_mask(solver.frozen, settings.plant_ramp_frames * step)
+    legs = _planted_leg_mask(solver.frozen, settings.plant_ramp_frames * _key_step(solver))
 
     def smoothed(sd: float) -> np.ndarray:
         return frame_increments(solver.keys, smooth_increments(solved, sd), nt) * legs
@@ -275,13 +279,12 @@ def _smoothing_choice(solver: WindowSolver, nt: int, settings: OptimizerSettings
         return smoothed(widths[0]), None, np.inf
     budget = settings.jerk_budget * _frame_jerk(solver.base_pos)
     narrowest = None
-    for i, sd in enumerate(widths):
+    for sd in widths[:-1]:
         increments = smoothed(sd)
-        if i == len(widths) - 1 or _jerk_with(solver, increments) <= budget:
+        if _jerk_with(solver, increments) <= budget:
             return increments, narrowest, budget
-        if narrowest is None:
-            narrowest = increments
-    raise AssertionError("unreachable")
+        narrowest = increments if narrowest is None else narrowest
+    return smoothed(widths[-1]), narrowest, budget
 
 
 def window_objective_at(motion: Motion, character: Character, first: int, length: int = 1, *,
