@@ -193,3 +193,20 @@ def test_within_slack_states_the_guards_promise():
     assert within_slack(after, before, OptimizerSettings()).tolist() == [True, True, True, False, True, False]
     strict = OptimizerSettings(guard_slack=0, guard_share=0.0)
     assert within_slack(after, before, strict).tolist() == [True, False, False, False, False, False]
+
+
+def test_closing_gives_back_the_frames_between_two_close_given_back_frames_without_a_bump():
+    from moma_rt.runtime.collision.guard import close_gaps
+
+    top = np.ones(40)
+    top[[15, 19]] = 0.0  # two frames given back, 4 apart, ramp width 10
+    top[32] = 0.5
+    open_curve = smooth_scales(top, 10.0)
+    assert 0.0 < open_curve[17] < 0.1  # the bump between them
+    closed = smooth_scales(top, 10.0, close=True)
+    assert np.all(closed[15:20] == 0.0) and np.all(closed <= open_curve + 1e-12)
+    # Outside the gap the curve is the same ramp; a wider gap and a frame above 0 are left as they were.
+    assert np.allclose(closed[20:], open_curve[20:]) and np.allclose(closed[:15], open_curve[:15])
+    wide = np.ones(40)
+    wide[[5, 25]] = 0.0
+    assert np.array_equal(close_gaps(wide, 10.0), wide)

@@ -202,3 +202,29 @@ def test_the_legs_of_planted_feet_get_no_correction_after_the_smoothing(chain):
     leg = increments[:, 0, 0]
     assert np.all(np.diff(leg[5:16]) <= 1e-12) and np.abs(np.diff(leg, 3)).max() < 0.05
     assert OptimizerSettings(temporal=False).solved().plant_ramp_frames == 0.0
+
+
+def test_the_jerk_cap_scales_the_whole_correction_down_and_gives_the_input_back_at_one(chain):
+    from moma_rt.runtime.collision.report import KEPT_CHECKED, KEPT_INPUT
+    from moma_rt.runtime.metrics import jitter
+
+    m = bend_motion(chain, 65 + 7 * np.sin(np.linspace(0, 3 * np.pi, 16)))
+    free, free_rep = optimize_collisions(m, chain, jerk_cap=None)
+    assert jitter(free, m) > 1.03  # the uncapped correction adds jerk on this clip
+    capped, rep = optimize_collisions(m, chain, jerk_cap=1.02)
+    assert jitter(capped, m) <= 1.02
+    # Part of the correction is kept, and the guard's promise still holds on every frame.
+    assert free_rep.collisions_after.sum() < rep.collisions_after.sum() < rep.collisions_before.sum()
+    assert np.all(rep.kept == KEPT_CHECKED)
+    assert np.all(within_slack(rep.collisions_after, rep.collisions_before, rep.settings))
+    # A cap no correction can meet gives the input back, to the bit.
+    same, rep = optimize_collisions(m, chain, jerk_cap=1.0)
+    assert np.array_equal(same.rotations, m.rotations) and np.all(rep.kept == KEPT_INPUT)
+
+
+def test_settings_reject_a_jerk_cap_below_one():
+    from moma_rt.runtime.collision import OptimizerSettings
+
+    with pytest.raises(InvalidDataError, match="jerk_cap"):
+        OptimizerSettings(jerk_cap=0.95)
+    assert OptimizerSettings(jerk_cap=None).jerk_cap is None

@@ -85,13 +85,32 @@ def ramp_envelope(admissible: np.ndarray, width: float) -> np.ndarray:
     return out
 
 
-def smooth_scales(admissible: np.ndarray, width: float, cuts: np.ndarray | None = None) -> np.ndarray:
+def close_gaps(admissible: np.ndarray, width: float) -> np.ndarray:
+    """``admissible`` with the frames between two frames given back (scale 0) at most ``width`` frames apart
+    given back too (round 8). The envelope between two such frames is a bump, at most half-way up and down
+    within ``width`` frames, and the third difference of that bump was the largest spike in the jerk (P3:
+    raise-up onto the Wizard, 10x the input's jerk on two frames). (T,) -> (T,)"""
+    zero = np.flatnonzero(admissible == 0.0)
+    if zero.size < 2:
+        return admissible
+    out = admissible.copy()
+    for a, b in zip(zero[:-1].tolist(), zero[1:].tolist()):
+        if 1 < b - a <= width:
+            out[a:b] = 0.0
+    return out
+
+
+def smooth_scales(admissible: np.ndarray, width: float, cuts: np.ndarray | None = None,
+                  close: bool = False) -> np.ndarray:
     """Scales that change smoothly over time and never exceed ``admissible``: its :func:`ramp_envelope` over
-    ``width`` frames. ``cuts`` (T - 1,) bool: the curve may step between frames t and t + 1 where ``cuts[t]``;
-    each piece between cuts is made smooth on its own. (T,) -> (T,)"""
+    ``width`` frames (with ``close``, that of :func:`close_gaps` of it). ``cuts`` (T - 1,) bool: the curve may
+    step between frames t and t + 1 where ``cuts[t]``; each piece between cuts is made smooth on its own.
+    (T,) -> (T,)"""
     admissible = np.asarray(admissible, dtype=np.float64)
     if width <= 1.0 or admissible.shape[0] < 2:
         return admissible.copy()
+    if close:
+        admissible = close_gaps(admissible, width)
     if cuts is not None and np.any(cuts):
         edges = np.concatenate([[0], np.flatnonzero(cuts) + 1, [admissible.shape[0]]])
         return np.concatenate([ramp_envelope(admissible[a:b], width) for a, b in zip(edges[:-1], edges[1:])])
@@ -136,13 +155,14 @@ class ClipGuard:
     """
 
     def __init__(self, solver, increments: np.ndarray, width: float, breaks: bool = False, slack: int = 0,
-                 share: float = 0.0) -> None:
+                 share: float = 0.0, close: bool = False) -> None:
         self.solver = solver
         self.increments = increments
         self.width = float(width)
         self.breaks = bool(breaks)
         self.slack = int(slack)
         self.share = float(share)
+        self.close = bool(close)
         nt = increments.shape[0]
         self.passed: list[dict[float, tuple[int, float]]] = [{} for _ in range(nt)]
         self.failed: list[set[float]] = [set() for _ in range(nt)]
@@ -196,7 +216,7 @@ class ClipGuard:
         cuts = np.zeros(max(nt - 1, 0), dtype=bool)
         # Frames a cut may protect: those farther than the ramp's width from every frame given back on its own.
         far = _distance_to(np.flatnonzero(top == 0.0), nt) > self.width
-        scale = smooth_scales(top, self.width, cuts)
+        scale = smooth_scales(top, self.width, cuts, self.close)
         for _ in range(MAX_ROUNDS):
             lowered = False
             for t in np.flatnonzero(scale > 0).tolist():
@@ -209,7 +229,7 @@ class ClipGuard:
                 top[t] = lower
             if not lowered:
                 break
-            scale = smooth_scales(top, self.width, cuts)
+            scale = smooth_scales(top, self.width, cuts, self.close)
         kept = np.full(nt, KEPT_INPUT, dtype=np.int64)
         count = np.zeros(nt, dtype=np.int64)
         fie = np.zeros(nt)

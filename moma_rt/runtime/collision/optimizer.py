@@ -29,10 +29,15 @@ from .detect import CollisionModel
 from .parts import default_variable_joints
 from .penalty import FaceObjective
 from .guard import ClipGuard, frame_increments, ramp_envelope, smooth_increments
-from .report import KEPT_INPUT, CollisionReport, FrameCounter, frame_collisions
+from .report import KEPT_CHECKED, KEPT_INPUT, KEPT_SOLVED, CollisionReport, FrameCounter, frame_collisions
 from .settings import OptimizerSettings
 from .vertex_baseline import VertexObjective
 from .window import WindowSolver, window_objective
+
+# Rounds of scaling the whole correction down to the jerk cap and guarding it again (_jerk_capped).
+CAP_ROUNDS = 3
+# Ramp widths, as multiples of the settings' own, tried before the whole correction is scaled down.
+CAP_RAMP_FACTORS = (1.0, 2.0, 3.0)
 
 __all__ = ["CollisionReport", "OptimizerSettings", "frame_collisions", "optimize_collisions", "window_objective_at"]
 
@@ -194,24 +199,78 @@ def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
     is over the budget, the narrowest width is guarded as well, and the smoother of the two outputs kept."""
     chosen, narrowest, budget = _smoothing_choice(solver, nt, settings)
     out = _guarded(solver, chosen, settings)
-    if narrowest is None:
+    if narrowest is not None:
+        jerk = _jerk_with(solver, out[0])
+        if jerk > budget:
+            other = _guarded(solver, narrowest, settings)
+            out = other if _jerk_with(solver, other[0]) < jerk else out
+    return _jerk_capped(solver, out, chosen, settings)
+
+
+def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, settings: OptimizerSettings):
+    """The guarded output, scaled down as a whole until the clip has at most ``jerk_cap`` times the input's
+    joint jerk (round 8). The scale is the largest that meets the cap (bisection, forward kinematics only);
+    the scaled correction is guarded again, because a count is not monotone in the scale, and the guard's new
+    ramps can add jerk of their own, so this repeats up to ``CAP_ROUNDS`` times; a clip still over the cap
+    then is the input. So no output has more jerk than the cap allows: the issue ranks shaking above a
+    small interpenetration. -> the same tuple as :func:`_guarded`"""
+    if settings.jerk_cap is None or out[0].shape[0] < 4:
         return out
+    cap = settings.jerk_cap * _frame_jerk(solver.base_pos)
     jerk = _jerk_with(solver, out[0])
-    if jerk <= budget:
+    if jerk <= cap:
         return out
-    other = _guarded(solver, narrowest, settings)
-    return other if _jerk_with(solver, other[0]) < jerk else out
+    # First the guard's ramps without bumps, then wider: they are most of what is over the cap on cloth.
+    width = settings.ramp_width(_key_step(solver))
+    for factor in CAP_RAMP_FACTORS if width > 0 else ():
+        wide = _guarded(solver, chosen, settings, width=factor * width, close=True)
+        wide_jerk = _jerk_with(solver, wide[0])
+        if wide_jerk <= cap:
+            return wide
+        if wide_jerk < jerk:
+            out, jerk = wide, wide_jerk
+    increments = out[0]
+    for _ in range(CAP_ROUNDS):
+        if _jerk_with(solver, increments) <= cap:
+            return out
+        alpha = _largest_scale_within(solver, increments, cap)
+        if alpha <= 0.0:
+            break
+        out = _guarded(solver, alpha * increments, settings)
+        kept = out[1].copy()
+        kept[kept == KEPT_SOLVED] = KEPT_CHECKED
+        out = (out[0], kept) + tuple(out[2:])
+        increments = out[0]
+    if _jerk_with(solver, increments) <= cap:
+        return out
+    nt = increments.shape[0]
+    return (np.zeros_like(increments), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
+            np.zeros(nt))
 
 
-def _guarded(solver: WindowSolver, increments: np.ndarray, settings: OptimizerSettings):
+def _largest_scale_within(solver: WindowSolver, increments: np.ndarray, cap: float, steps: int = 10) -> float:
+    """The largest ``a`` in [0, 1] (to ``2**-steps``) with the input's jerk under ``a * increments`` at most
+    ``cap``, taking the jerk as rising with ``a`` (bisection)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if _jerk_with(solver, mid * increments) <= cap:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def _guarded(solver: WindowSolver, increments: np.ndarray, settings: OptimizerSettings,
+             width: float | None = None, close: bool = False):
     """The clip's guard (:class:`~.guard.ClipGuard`) over ``increments`` with the settings' slack; again
     without it when the frames it let through would leave the clip with more penalised pairs in all than its
     input (the slack is there for grazes next to what it removes, not to make a clip worse)."""
-    width = settings.ramp_width(_key_step(solver))
+    width = settings.ramp_width(_key_step(solver)) if width is None else width
 
     def run(slack: int, share: float):
         return ClipGuard(solver, increments, width, breaks=settings.ramp_breaks,
-                         slack=slack, share=share).run()
+                         slack=slack, share=share, close=close).run()
 
     out = run(settings.guard_slack, settings.guard_share)
     if settings.guard_slack == 0 and settings.guard_share == 0:

@@ -50,6 +50,10 @@ class OptimizerSettings:
             ``max_smooth_frames``) until the input with the whole correction has at most ``jerk_budget`` times
             the input's joint jerk; the widest when none does (``max_smooth_frames`` at or below
             ``smooth_frames``: one width, as before round 7).
+        jerk_cap: after the guard, the clip's whole correction is scaled down (and guarded again) until the
+            output has at most this many times the input's joint jerk; a clip that cannot be brought under it
+            is the input (None: no cap). 1.08 keeps a margin under the issue's 1.1 for measures over other
+            joints or rates (round 8).
         fallback_frames: where the guard must scale a frame's correction down, its neighbours are scaled
             down with it over a smooth ramp that reaches the full correction ``2 (fallback_frames + 1)`` key
             frames away (0: each frame on its own).
@@ -89,6 +93,7 @@ class OptimizerSettings:
     smooth_frames: float = 3.0  # round 6: 2 -> 3
     max_smooth_frames: float = 9.0  # round 7
     jerk_budget: float = 1.02  # round 7 (1.05 first: docs/collision.md)
+    jerk_cap: float | None = 1.08  # round 8
     fallback_frames: float = 4.0  # round 7: 2 -> 4 (a smootherstep ramp over 10 key frames)
     ramp_breaks: bool = False  # round 7: True -> False (docs/collision.md)
     guard_slack: int = 2  # round 7: 0 -> 2
@@ -120,6 +125,8 @@ class OptimizerSettings:
                 raise bad(name, "1 or more")
         if not self.jerk_budget >= 1.0:
             raise bad("jerk_budget", "1 or more")
+        if self.jerk_cap is not None and not self.jerk_cap >= 1.0:
+            raise bad("jerk_cap", "1 or more, or None")
         if not 0.0 <= self.guard_share < 1.0:
             raise bad("guard_share", "in [0, 1)")
         for name in ("redetect", "pair_tolerance", "guard_slack"):
