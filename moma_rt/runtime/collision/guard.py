@@ -152,10 +152,14 @@ class ClipGuard:
         breaks: cut the curve instead of giving a frame back for a neighbour's ramp (module docstring).
         slack, share: a frame passes with ``n`` penalised pairs when ``n - max(slack, floor(share * n))`` is no
             more than its input's (0, 0: never more than the input).
+        close: give back the frames between two frames given back within ``width`` of each other
+            (:func:`close_gaps`; the optimizer's jerk cap uses it).
+        counts: ``{(frame, scale): (pairs, FIE)}`` of these increments, shared by guards over the same
+            increments (with another slack or width), so that no frame is detected twice at one scale.
     """
 
     def __init__(self, solver, increments: np.ndarray, width: float, breaks: bool = False, slack: int = 0,
-                 share: float = 0.0, close: bool = False) -> None:
+                 share: float = 0.0, close: bool = False, counts: dict | None = None) -> None:
         self.solver = solver
         self.increments = increments
         self.width = float(width)
@@ -163,6 +167,7 @@ class ClipGuard:
         self.slack = int(slack)
         self.share = float(share)
         self.close = bool(close)
+        self.counts = {} if counts is None else counts
         nt = increments.shape[0]
         self.passed: list[dict[float, tuple[int, float]]] = [{} for _ in range(nt)]
         self.failed: list[set[float]] = [set() for _ in range(nt)]
@@ -180,8 +185,11 @@ class ClipGuard:
         if any(abs(s - scale) < _SAME for s in self.failed[t]):
             return False
         solver = self.solver
-        n, fie = solver.counter.count(t, solver.counter.rotations(t, scale * self.increments[t]))
-        solver.detections[t] += 1
+        key = (t, round(float(scale), 9))
+        if key not in self.counts:
+            self.counts[key] = solver.counter.count(t, solver.counter.rotations(t, scale * self.increments[t]))
+            solver.detections[t] += 1
+        n, fie = self.counts[key]
         over = self.allowed_over(n)
         if n <= over or solver.input_has_at_least(t, n - over):
             self.passed[t][scale] = (n, fie)

@@ -198,16 +198,17 @@ def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
     to be scaled down, and the ramps are jerk too. So when a wider width was chosen and its guarded output
     is over the budget, the narrowest width is guarded as well, and the smoother of the two outputs kept."""
     chosen, narrowest, budget = _smoothing_choice(solver, nt, settings)
-    out = _guarded(solver, chosen, settings)
+    counts: dict = {}  # the chosen increments' counts, for the cap's guards over them
+    out = _guarded(solver, chosen, settings, counts=counts)
     if narrowest is not None:
         jerk = _jerk_with(solver, out[0])
         if jerk > budget:
             other = _guarded(solver, narrowest, settings)
             out = other if _jerk_with(solver, other[0]) < jerk else out
-    return _jerk_capped(solver, out, chosen, settings)
+    return _jerk_capped(solver, out, chosen, counts, settings)
 
 
-def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, settings: OptimizerSettings):
+def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, settings: OptimizerSettings):
     """The guarded output, scaled down as a whole until the clip has at most ``jerk_cap`` times the input's
     joint jerk (round 8). The scale is the largest that meets the cap (bisection, forward kinematics only);
     the scaled correction is guarded again, because a count is not monotone in the scale, and the guard's new
@@ -223,7 +224,7 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, settings: Optimi
     # First the guard's ramps without bumps, then wider: they are most of what is over the cap on cloth.
     width = settings.ramp_width(_key_step(solver))
     for factor in CAP_RAMP_FACTORS if width > 0 else ():
-        wide = _guarded(solver, chosen, settings, width=factor * width, close=True)
+        wide = _guarded(solver, chosen, settings, width=factor * width, close=True, counts=counts)
         wide_jerk = _jerk_with(solver, wide[0])
         if wide_jerk <= cap:
             return wide
@@ -262,15 +263,16 @@ def _largest_scale_within(solver: WindowSolver, increments: np.ndarray, cap: flo
 
 
 def _guarded(solver: WindowSolver, increments: np.ndarray, settings: OptimizerSettings,
-             width: float | None = None, close: bool = False):
+             width: float | None = None, close: bool = False, counts: dict | None = None):
     """The clip's guard (:class:`~.guard.ClipGuard`) over ``increments`` with the settings' slack; again
     without it when the frames it let through would leave the clip with more penalised pairs in all than its
     input (the slack is there for grazes next to what it removes, not to make a clip worse)."""
     width = settings.ramp_width(_key_step(solver)) if width is None else width
+    counts = {} if counts is None else counts
 
     def run(slack: int, share: float):
         return ClipGuard(solver, increments, width, breaks=settings.ramp_breaks,
-                         slack=slack, share=share, close=close).run()
+                         slack=slack, share=share, close=close, counts=counts).run()
 
     out = run(settings.guard_slack, settings.guard_share)
     if settings.guard_slack == 0 and settings.guard_share == 0:
