@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .vectors import unit
+from .vectors import cross, unit
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 
@@ -26,8 +26,10 @@ def identity(shape: tuple[int, ...] = (), dtype=np.float64) -> np.ndarray:
 
 def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` (apply ``b``, then ``a``). (..., 4) x (..., 4) -> (..., 4)."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b), -1, 0)
+    a, b = np.asarray(a), np.asarray(b)
+    # Components by indexing, not np.moveaxis: the per-call overhead counts in the collision stage's FK.
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return np.stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
@@ -72,8 +74,8 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     v = np.asarray(v)
     w = q[..., :1]
     u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * cross(u, v)
+    return v + w * t + cross(u, t)
 
 
 def to_matrix(q: np.ndarray) -> np.ndarray:

@@ -210,3 +210,22 @@ def test_closing_gives_back_the_frames_between_two_close_given_back_frames_witho
     wide = np.ones(40)
     wide[[5, 25]] = 0.0
     assert np.array_equal(close_gaps(wide, 10.0), wide)
+
+
+def test_guards_over_the_same_increments_share_their_counts():
+    nt = 20
+    inc = np.ones((nt, 1, 3))
+    inputs = np.zeros(nt, dtype=int)
+    # Frame 10 is worse than its input at every scale but 0; its neighbours are checked on the ramp.
+    pairs = lambda t, a: 5 if t == 10 and a > 0 else 0  # noqa: E731
+    solver = _Solver(pairs, inputs, inc)
+    counts: dict = {}
+    first = ClipGuard(solver, inc, 6.0, counts=counts).run()
+    detected = solver.detections.sum()
+    assert detected > nt and len(counts) == detected
+    # Another slack and a wider ramp: only the new scales on the wider ramp are detected.
+    again = ClipGuard(solver, inc, 6.0, slack=2, counts=counts).run()
+    assert solver.detections.sum() == detected and np.array_equal(again[1], first[1])
+    wide = ClipGuard(solver, inc, 12.0, counts=counts).run()
+    new = solver.detections.sum() - detected
+    assert 0 < new < nt and np.all(wide[0][10] == 0.0)

@@ -154,8 +154,8 @@ class ClipGuard:
             more than its input's (0, 0: never more than the input).
         close: give back the frames between two frames given back within ``width`` of each other
             (:func:`close_gaps`; the optimizer's jerk cap uses it).
-        counts: ``{(frame, scale): (pairs, FIE)}`` of these increments, shared by guards over the same
-            increments (with another slack or width), so that no frame is detected twice at one scale.
+        counts: ``{(frame, increments' bytes): (pairs, FIE)}``, shared by the guards of one clip (another
+            slack, width or scale curve), so that no frame is detected twice at one increment.
     """
 
     def __init__(self, solver, increments: np.ndarray, width: float, breaks: bool = False, slack: int = 0,
@@ -185,9 +185,10 @@ class ClipGuard:
         if any(abs(s - scale) < _SAME for s in self.failed[t]):
             return False
         solver = self.solver
-        key = (t, round(float(scale), 9))
+        delta = scale * self.increments[t]
+        key = (t, delta.tobytes())
         if key not in self.counts:
-            self.counts[key] = solver.counter.count(t, solver.counter.rotations(t, scale * self.increments[t]))
+            self.counts[key] = solver.counter.count(t, solver.counter.rotations(t, delta))
             solver.detections[t] += 1
         n, fie = self.counts[key]
         over = self.allowed_over(n)

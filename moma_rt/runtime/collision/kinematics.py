@@ -241,7 +241,7 @@ class PointSet:
                grad_points: np.ndarray) -> np.ndarray:
         """World torques on the variable joints from gradients on the points (num_points, 3). -> (n, 3)"""
         g = grad_points[self.point] * self.weight[:, None]
-        t1 = self.torque_matrix @ cross(entry_points, g)
-        t2 = self.torque_matrix @ g
+        # One sparse product for both sums (its per-call cost is most of it at these sizes).
+        both = self.torque_matrix @ np.concatenate([cross(entry_points, g), g], axis=1)
         nv = self.pose.variable.shape[0]
-        return t1 - cross(state["pos"][:nv], t2)
+        return both[:, :3] - cross(state["pos"][:nv], both[:, 3:])

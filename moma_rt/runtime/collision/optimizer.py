@@ -10,6 +10,10 @@ No output frame has more penalised colliding pairs than the same input frame, be
 (smoothed over time, by the narrowest Gaussian within the jerk budget) only if it passes, else part of it,
 scaled down smoothly over its neighbours too (:mod:`.guard`), else it is the input, to the bit
 (``CollisionReport.kept`` says which). The report counts exactly the motion it returns.
+
+No output has more than ``jerk_cap`` (1.08) times its input's joint jerk: over it, the guard's ramps are
+closed over short gaps and widened, then the whole correction is scaled down, and a clip that still cannot
+meet it is the input (:func:`_jerk_capped`, round 8).
 """
 
 from __future__ import annotations
@@ -196,33 +200,43 @@ def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
     The Gaussian's width is the narrowest whose whole correction stays within the jerk budget
     (:func:`_smoothing_choice`). The guard can undo that: a wider correction reaches frames that then have
     to be scaled down, and the ramps are jerk too. So when a wider width was chosen and its guarded output
-    is over the budget, the narrowest width is guarded as well, and the smoother of the two outputs kept."""
+    is over the budget, the narrowest width is guarded as well, and the smoother of the two outputs kept.
+    Last, the jerk cap (:func:`_jerk_capped`)."""
     chosen, narrowest, budget = _smoothing_choice(solver, nt, settings)
-    counts: dict = {}  # the chosen increments' counts, for the cap's guards over them
+    counts: dict = {}  # every guard's counts of this clip, by frame and increments
     out = _guarded(solver, chosen, settings, counts=counts)
     if narrowest is not None:
         jerk = _jerk_with(solver, out[0])
         if jerk > budget:
-            other = _guarded(solver, narrowest, settings)
+            other = _guarded(solver, narrowest, settings, counts=counts)
             out = other if _jerk_with(solver, other[0]) < jerk else out
     return _jerk_capped(solver, out, chosen, counts, settings)
 
 
 def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, settings: OptimizerSettings):
-    """The guarded output, scaled down as a whole until the clip has at most ``jerk_cap`` times the input's
-    joint jerk (round 8). The scale is the largest that meets the cap (bisection, forward kinematics only);
-    the scaled correction is guarded again, because a count is not monotone in the scale, and the guard's new
-    ramps can add jerk of their own, so this repeats up to ``CAP_ROUNDS`` times; a clip still over the cap
-    then is the input. So no output has more jerk than the cap allows: the issue ranks shaking above a
-    small interpenetration. -> the same tuple as :func:`_guarded`"""
+    """The guarded output, or one with at most ``jerk_cap`` times the input's joint jerk (round 8).
+
+    In order, until one meets the cap:
+
+    1. the guard over the ``chosen`` increments again with its gaps closed (:func:`~.guard.close_gaps`: no
+       bump between two frames given back close together), over the ramp's width and then 2 and 3 times it
+       (``CAP_RAMP_FACTORS``); the ramps are most of what is over the cap on the cloth characters;
+    2. the smoothest output so far scaled down as a whole, by the largest scale that meets the cap
+       (:func:`_largest_scale_within`, forward kinematics only), and guarded again, because a count is not
+       monotone in the scale and the new ramps can add jerk of their own; up to ``CAP_ROUNDS`` times;
+    3. the input.
+
+    Every guard shares the clip's ``counts``, so a frame is detected once per increment it is tried at. The
+    issue ranks shaking above a small interpenetration, so removal gives way to the cap.
+    -> the same tuple as :func:`_guarded`"""
     if settings.jerk_cap is None or out[0].shape[0] < 4:
         return out
     cap = settings.jerk_cap * _frame_jerk(solver.base_pos)
     jerk = _jerk_with(solver, out[0])
     if jerk <= cap:
         return out
-    # First the guard's ramps without bumps, then wider: they are most of what is over the cap on cloth.
     width = settings.ramp_width(_key_step(solver))
+    # First the guard's ramps without bumps, then wider (from counts already known where nothing changes).
     for factor in CAP_RAMP_FACTORS if width > 0 else ():
         wide = _guarded(solver, chosen, settings, width=factor * width, close=True, counts=counts)
         wide_jerk = _jerk_with(solver, wide[0])
@@ -230,28 +244,29 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
             return wide
         if wide_jerk < jerk:
             out, jerk = wide, wide_jerk
-    increments = out[0]
     for _ in range(CAP_ROUNDS):
-        if _jerk_with(solver, increments) <= cap:
-            return out
-        alpha = _largest_scale_within(solver, increments, cap)
+        alpha = _largest_scale_within(solver, out[0], cap)
         if alpha <= 0.0:
             break
-        out = _guarded(solver, alpha * increments, settings)
+        out = _guarded(solver, alpha * out[0], settings, counts=counts)
         kept = out[1].copy()
-        kept[kept == KEPT_SOLVED] = KEPT_CHECKED
+        # A frame is "solved" only with its whole correction.
+        kept[(kept == KEPT_SOLVED) & np.any(out[0] != chosen, axis=(1, 2))] = KEPT_CHECKED
         out = (out[0], kept) + tuple(out[2:])
-        increments = out[0]
-    if _jerk_with(solver, increments) <= cap:
-        return out
-    nt = increments.shape[0]
-    return (np.zeros_like(increments), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
+        if _jerk_with(solver, out[0]) <= cap:
+            return out
+    nt = out[0].shape[0]
+    return (np.zeros_like(out[0]), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
             np.zeros(nt))
 
 
 def _largest_scale_within(solver: WindowSolver, increments: np.ndarray, cap: float, steps: int = 10) -> float:
     """The largest ``a`` in [0, 1] (to ``2**-steps``) with the input's jerk under ``a * increments`` at most
-    ``cap``, taking the jerk as rising with ``a`` (bisection)."""
+    ``cap``, taking the jerk as rising with ``a`` (bisection).
+
+    One scale for the whole clip: round 8 also tried a curve lowest where the correction adds most jerk,
+    and it removed less (P3, eight pairs over the cap: 33% against 53% of the pairs), because that is where
+    the correction is largest, which is where the collisions are."""
     lo, hi = 0.0, 1.0
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
@@ -303,12 +318,17 @@ def _planted_leg_mask(frozen: np.ndarray, width: float) -> np.ndarray:
     return ramp_envelope(free, width)[..., None] if width > 1.0 else free[..., None]
 
 
-def _jerk_with(solver: WindowSolver, increments: np.ndarray) -> float:
-    """Mean joint jerk (heights per frame cubed) of the input with ``increments`` (T, n, 3) applied."""
+def _positions_with(solver: WindowSolver, increments: np.ndarray) -> np.ndarray:
+    """Joint positions (heights) of the input with ``increments`` (T, n, 3) applied. -> (T, J, 3)"""
     motion, counter = solver.counter.motion, solver.counter
     rot = motion.rotations.copy()
     rot[:, counter.variable] = quat.mul(motion.rotations[:, counter.variable], quat.from_rotvec(increments))
-    return _frame_jerk(motion.skeleton.fk(rot, motion.root_positions, counter.translations)[1] * counter.scale)
+    return motion.skeleton.fk(rot, motion.root_positions, counter.translations)[1] * counter.scale
+
+
+def _jerk_with(solver: WindowSolver, increments: np.ndarray) -> float:
+    """Mean joint jerk (heights per frame cubed) of the input with ``increments`` (T, n, 3) applied."""
+    return _frame_jerk(_positions_with(solver, increments))
 
 
 def _frame_jerk(positions: np.ndarray) -> float:
