@@ -390,6 +390,13 @@ def compare_detection(frames=(0, 10, 20), repeats: int = 5, cache=None) -> list[
     return out
 
 
+def _fastest(best, rows):
+    """Per row, the run with the lower CPU time (rows of repeated runs of the same cases)."""
+    if best is None:
+        return rows
+    return [b if r is None or (b is not None and b["cpu_ms"] <= r["cpu_ms"]) else r for b, r in zip(best, rows)]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="five cases, 12 frames, a 4-point sweep")
@@ -407,6 +414,9 @@ def main(argv=None) -> int:
     ap.add_argument("--also", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
                     help="also run the current solver with these settings (a row each; repeatable)")
     ap.add_argument("--old-ref", default=OLD_SOLVER_REF, help="git commit of the old solver")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="run every row this many times, the new and the old solver in turn, and keep each "
+                         "one's fastest run (these machines are noisy; the numbers other than times are the same)")
     ap.add_argument("--detect", action="store_true", help="only compare detection algorithms")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -447,9 +457,11 @@ def main(argv=None) -> int:
         variants.append((dict(options, **extra), f", {spec}", False))
     for case in cases:
         for opts, suffix, with_old in variants:
-            new = run_case(*case, frames, methods, cache, opts)
-            old = (run_old_case(code, case, frames, methods, opts) if code is not None and with_old
-                   else [None] * len(new))
+            new = old = None
+            for _ in range(max(1, args.repeats)):
+                new = _fastest(new, run_case(*case, frames, methods, cache, opts))
+                old = _fastest(old, run_old_case(code, case, frames, methods, opts) if code is not None and with_old
+                               else [None] * len(new))
             for n, o in zip(new, old):
                 for r in (n, o):
                     if r is None:

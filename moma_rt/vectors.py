@@ -13,10 +13,13 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross products ``a x b``. (..., 3), (..., 3) -> (..., 3), broadcast"""
     ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
     bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b, np.float16))
-    out[..., 0] = ay * bz - az * by
-    out[..., 1] = az * bx - ax * bz
-    out[..., 2] = ax * by - ay * bx
+    # Shape and dtype without the general routines when they are plain (most calls): they cost as much here.
+    shape = a.shape if a.shape == b.shape else np.broadcast_shapes(a.shape, b.shape)
+    dtype = a.dtype if a.dtype == b.dtype and a.dtype.kind == "f" else np.result_type(a, b, np.float16)
+    out = np.empty(shape, dtype=dtype)
+    np.subtract(ay * bz, az * by, out=out[..., 0])
+    np.subtract(az * bx, ax * bz, out=out[..., 1])
+    np.subtract(ax * by, ay * bx, out=out[..., 2])
     return out
 
 
