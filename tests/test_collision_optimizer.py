@@ -228,3 +228,12 @@ def test_settings_reject_a_jerk_cap_below_one():
     with pytest.raises(InvalidDataError, match="jerk_cap"):
         OptimizerSettings(jerk_cap=0.95)
     assert OptimizerSettings(jerk_cap=None).jerk_cap is None
+
+
+def test_the_report_says_what_the_jerk_cap_did(chain):
+    m = bend_motion(chain, 65 + 7 * np.sin(np.linspace(0, 3 * np.pi, 16)))
+    assert optimize_collisions(m, chain, jerk_cap=None)[1].jerk_capped == ""
+    rep = optimize_collisions(m, chain, jerk_cap=1.02)[1]
+    assert rep.jerk_capped.startswith("scaled ") and 0.0 < float(rep.jerk_capped.split()[1]) < 1.0
+    assert rep.summary()["jerk_capped"] == rep.jerk_capped
+    assert optimize_collisions(m, chain, jerk_cap=1.0)[1].jerk_capped == "input"

@@ -160,7 +160,7 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     solver = _solver(motion, character, reference, settings, model, variable, keys, feet)
     solver.run()
     start = time.perf_counter()
-    delta, kept, after, fie_a = _all_frames(solver, nt, settings.solved())
+    delta, kept, after, fie_a, capped = _all_frames(solver, nt, settings.solved())
     counter = solver.counter
     out_rot = np.stack([counter.rotations(t, delta[t]) if kept[t] != KEPT_INPUT else motion.rotations[t]
                         for t in range(nt)]) if nt else motion.rotations.copy()
@@ -189,13 +189,14 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
         before, fie_b = np.zeros(nt, dtype=np.int64), np.zeros(nt)
         after, fie_a = np.zeros(nt, dtype=np.int64), np.zeros(nt)
     report = CollisionReport(settings.method, before, after, fie_b, fie_a, ms, iters, evals,
-                             solver.detections.copy(), first_pairs, load, kept, settings)
+                             solver.detections.copy(), first_pairs, load, kept, settings, capped)
     return result, report
 
 
 def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
     """Every frame's increments, kept code and counts: the key frames' solved increments smoothed over time,
-    interpolated in between, and scaled by the clip's guard (:mod:`.guard`). -> (T, n, 3), (T,), (T,), (T,)
+    interpolated in between, and scaled by the clip's guard (:mod:`.guard`). -> (T, n, 3), (T,), (T,), (T,),
+    and what the jerk cap did (``CollisionReport.jerk_capped``)
 
     The Gaussian's width is the narrowest whose whole correction stays within the jerk budget
     (:func:`_smoothing_choice`). The guard can undo that: a wider correction reaches frames that then have
@@ -214,7 +215,8 @@ def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
 
 
 def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, settings: OptimizerSettings):
-    """The guarded output, or one with at most ``jerk_cap`` times the input's joint jerk (round 8).
+    """The guarded output, or one with at most ``jerk_cap`` times the input's joint jerk (round 8), and what
+    was done for the cap ("" nothing, "closed ramp xF", "scaled A" or "input").
 
     In order, until one meets the cap:
 
@@ -228,36 +230,38 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
 
     Every guard shares the clip's ``counts``, so a frame is detected once per increment it is tried at. The
     issue ranks shaking above a small interpenetration, so removal gives way to the cap.
-    -> the same tuple as :func:`_guarded`"""
+    -> the tuple of :func:`_guarded` plus that label"""
     if settings.jerk_cap is None or out[0].shape[0] < 4:
-        return out
+        return out + ("",)
     cap = settings.jerk_cap * _frame_jerk(solver.base_pos)
     jerk = _jerk_with(solver, out[0])
     if jerk <= cap:
-        return out
+        return out + ("",)
     width = settings.ramp_width(_key_step(solver))
     # First the guard's ramps without bumps, then wider (from counts already known where nothing changes).
     for factor in CAP_RAMP_FACTORS if width > 0 else ():
         wide = _guarded(solver, chosen, settings, width=factor * width, close=True, counts=counts)
         wide_jerk = _jerk_with(solver, wide[0])
         if wide_jerk <= cap:
-            return wide
+            return wide + (f"closed ramp x{factor:g}",)
         if wide_jerk < jerk:
             out, jerk = wide, wide_jerk
+    total = 1.0
     for _ in range(CAP_ROUNDS):
         alpha = _largest_scale_within(solver, out[0], cap)
         if alpha <= 0.0:
             break
+        total *= alpha
         out = _guarded(solver, alpha * out[0], settings, counts=counts)
         kept = out[1].copy()
         # A frame is "solved" only with its whole correction.
         kept[(kept == KEPT_SOLVED) & np.any(out[0] != chosen, axis=(1, 2))] = KEPT_CHECKED
         out = (out[0], kept) + tuple(out[2:])
         if _jerk_with(solver, out[0]) <= cap:
-            return out
+            return out + (f"scaled {total:.2f}",)
     nt = out[0].shape[0]
     return (np.zeros_like(out[0]), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
-            np.zeros(nt))
+            np.zeros(nt), "input")
 
 
 def _largest_scale_within(solver: WindowSolver, increments: np.ndarray, cap: float, steps: int = 10) -> float:

@@ -37,6 +37,9 @@ class CollisionReport:
             input frame (every scale had more penalised pairs than the input beyond the guard's slack, or none was
             needed). (T,) int
         settings: the settings the optimizer ran with (``settings.lam`` is the λ used).
+        jerk_capped: what the jerk cap did to the clip (``settings.jerk_cap``): "" nothing (the output was
+            within it), "closed ramp xF" (the guard again with its gaps closed, its ramps F times as wide),
+            "scaled A" (the whole correction times A, guarded again) or "input" (the clip given back).
     """
 
     method: str
@@ -52,6 +55,7 @@ class CollisionReport:
     load: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0))
     kept: np.ndarray | None = None
     settings: OptimizerSettings | None = None
+    jerk_capped: str = ""
 
     @property
     def lam(self) -> float:
@@ -68,7 +72,7 @@ class CollisionReport:
                     ms_per_frame=float(np.mean(self.ms_per_frame)),
                     iterations=float(np.mean(self.iterations)), detections=float(np.mean(self.detections)),
                     frames_checked=int(np.sum(kept == KEPT_CHECKED)),
-                    frames_input=int(np.sum(kept == KEPT_INPUT)))
+                    frames_input=int(np.sum(kept == KEPT_INPUT)), jerk_capped=self.jerk_capped)
 
 
 class FrameCounter:
