@@ -245,3 +245,44 @@ def test_smoothing_over_time_does_not_slide_a_planted_foot(data):
         assert np.allclose(np.abs(np.sum(served.rotations[frames][:, leg] * base.rotations[frames][:, leg], -1)), 1.0)
         checked += frames.size
     assert checked >= 6
+
+
+@pytest.mark.parametrize("method", ["face", "vertex"])
+def test_the_stacked_window_is_its_frames_one_by_one(data, method):
+    # batch.WindowBatch evaluates a window's frames at once; each frame's FramePose and PointSets are the
+    # reference for its positions, penalty and gradients.
+    from moma_rt.runtime.collision import OptimizerSettings
+    from moma_rt.runtime.collision.batch import WindowBatch
+    from moma_rt.runtime.collision.optimizer import _solver, resolve_variable_joints
+
+    path = str(data / "characters/mixamo/Xbot.glb")
+    c = _character(path)
+    m = _motion(path, "walk")
+    settings = OptimizerSettings(method=method)
+    variable = resolve_variable_joints(c.skeleton, None)
+    solver = _solver(m, c, m, settings, _model(path), variable, np.arange(0, 4))
+    for k in range(4):
+        solver.detect(k)
+    frames = solver.prepare(np.arange(4))
+    assert sum(f.plan is not None for f in frames) >= 2
+    batch = WindowBatch(frames, solver.objective)
+    rng = np.random.default_rng(7)
+    x = rng.normal(0, 0.02, (4, variable.shape[0], 3))
+    state = batch.forward(x)
+    p = batch.joint_positions(state)
+    g = rng.normal(size=p.shape)
+    xi, t_pen = batch.penalty(state, 0.5)
+    grad = batch.delta_gradient(state, batch.joint_torque_of(state, p, g) + t_pen)
+    ref_xi = 0.0
+    for i, f in enumerate(frames):
+        st = f.pose.forward(x[i])
+        pi, yj = f.joints.positions(st)
+        assert np.allclose(pi, p[i], rtol=0, atol=1e-12)
+        torque = f.joints.torque(st, yj, g[i])
+        if f.plan is not None:
+            xv, yv = f.verts.positions(st)
+            v, gx = solver.objective.evaluate(f.plan, xv)
+            ref_xi += 0.5 * v
+            torque = torque + f.verts.torque(st, yv, 0.5 * gx)
+        assert np.allclose(f.pose.delta_gradient(st, torque), grad[i], rtol=1e-10, atol=1e-12)
+    assert ref_xi > 0 and np.isclose(xi, ref_xi, rtol=1e-12)

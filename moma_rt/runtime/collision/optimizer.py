@@ -39,9 +39,11 @@ from .vertex_baseline import VertexObjective
 from .window import WindowSolver, window_objective
 
 # Rounds of scaling the whole correction down to the jerk cap and guarding it again (_jerk_capped).
-CAP_ROUNDS = 3
+CAP_ROUNDS = 4
 # Ramp widths, as multiples of the settings' own, tried before the whole correction is scaled down.
 CAP_RAMP_FACTORS = (1.0, 2.0, 3.0)
+# A ramp candidate within the cap that keeps this share of the correction is taken without trying the scales.
+CAP_ENOUGH = 0.9
 
 __all__ = ["CollisionReport", "OptimizerSettings", "frame_collisions", "optimize_collisions", "window_objective_at"]
 
@@ -218,15 +220,18 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
     """The guarded output, or one with at most ``jerk_cap`` times the input's joint jerk (round 8), and what
     was done for the cap ("" nothing, "closed ramp xF", "scaled A" or "input").
 
-    In order, until one meets the cap:
+    The candidates, of which the one within the cap that keeps the most of the correction (the sum of
+    its increments' magnitudes) is returned, and the first that keeps ``CAP_ENOUGH`` of it at once:
 
     1. the guard over the ``chosen`` increments again with its gaps closed (:func:`~.guard.close_gaps`: no
        bump between two frames given back close together), over the ramp's width and then 2 and 3 times it
-       (``CAP_RAMP_FACTORS``); the ramps are most of what is over the cap on the cloth characters;
-    2. the smoothest output so far scaled down as a whole, by the largest scale that meets the cap
+       (``CAP_RAMP_FACTORS``); the ramps are most of what is over the cap on the cloth characters, but
+       closing can give a clip back whole (girl's unfiltered *RunTrack*), hence the comparison;
+    2. the smoothest output over the cap scaled down as a whole, by the largest scale that meets the cap
        (:func:`_largest_scale_within`, forward kinematics only), and guarded again, because a count is not
-       monotone in the scale and the new ramps can add jerk of their own; up to ``CAP_ROUNDS`` times;
-    3. the input.
+       monotone in the scale; the guard's new ramps can add jerk of their own, so up to ``CAP_ROUNDS``
+       times, each aiming the scale's jerk lower by the share the last round's guard overshot;
+    3. the input, when none is within the cap.
 
     Every guard shares the clip's ``counts``, so a frame is detected once per increment it is tried at. The
     issue ranks shaking above a small interpenetration, so removal gives way to the cap.
@@ -238,27 +243,43 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
     if jerk <= cap:
         return out + ("",)
     width = settings.ramp_width(_key_step(solver))
+    whole = float(np.abs(chosen).sum())
+    best: list = []  # (share of the correction kept, output with its label) of those within the cap
+
+    def within(candidate, label: str) -> bool:
+        share = float(np.abs(candidate[0]).sum()) / whole if whole > 0 else 0.0
+        if not best or share > best[0]:
+            best[:] = [share, candidate + (label,)]
+        return share >= CAP_ENOUGH
+
     # First the guard's ramps without bumps, then wider (from counts already known where nothing changes).
     for factor in CAP_RAMP_FACTORS if width > 0 else ():
         wide = _guarded(solver, chosen, settings, width=factor * width, close=True, counts=counts)
         wide_jerk = _jerk_with(solver, wide[0])
         if wide_jerk <= cap:
-            return wide + (f"closed ramp x{factor:g}",)
-        if wide_jerk < jerk:
+            if within(wide, f"closed ramp x{factor:g}"):
+                return best[1]
+        elif wide_jerk < jerk:
             out, jerk = wide, wide_jerk
-    total = 1.0
+    # One scale for the smoothest output over the cap, guarded again; the guard's new ramps add jerk of their
+    # own, so each round aims lower by what the last one overshot.
+    smoothest, target = out[0], cap
     for _ in range(CAP_ROUNDS):
-        alpha = _largest_scale_within(solver, out[0], cap)
+        alpha = _largest_scale_within(solver, smoothest, target)
         if alpha <= 0.0:
             break
-        total *= alpha
-        out = _guarded(solver, alpha * out[0], settings, counts=counts)
+        out = _guarded(solver, alpha * smoothest, settings, counts=counts)
         kept = out[1].copy()
         # A frame is "solved" only with its whole correction.
         kept[(kept == KEPT_SOLVED) & np.any(out[0] != chosen, axis=(1, 2))] = KEPT_CHECKED
         out = (out[0], kept) + tuple(out[2:])
-        if _jerk_with(solver, out[0]) <= cap:
-            return out + (f"scaled {total:.2f}",)
+        jerk = _jerk_with(solver, out[0])
+        if jerk <= cap:
+            within(out, f"scaled {alpha:.2f}")
+            break
+        target = 1.0 + (target - 1.0) * (cap - 1.0) / (jerk - 1.0)
+    if best:
+        return best[1]
     nt = out[0].shape[0]
     return (np.zeros_like(out[0]), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
             np.zeros(nt), "input")

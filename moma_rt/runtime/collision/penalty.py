@@ -151,6 +151,23 @@ class PenaltyPlan:
         self.num_pairs = pairs.shape[0] if n else 0
         self.num_evaluations = n
 
+    @classmethod
+    def stack(cls, plans: list["PenaltyPlan"], sizes: list[int]) -> "PenaltyPlan":
+        """One plan over the plans' local vertices laid end to end (``sizes[i]`` of plan ``i``): its xi is the
+        sum of theirs (for :class:`~.batch.WindowBatch`; evaluate it with ``local=True``)."""
+        out = cls.__new__(cls)
+        v_off, r_off = _offsets(sizes), _offsets([p.receiver_corners.shape[0] for p in plans])
+        out.vertex_ids = np.arange(int(sum(sizes)))
+        out.eval_vertex = np.concatenate([p.eval_vertex + o for p, o in zip(plans, v_off)])
+        out.receiver_corners = np.concatenate([p.receiver_corners + o for p, o in zip(plans, v_off)])
+        out.eval_receiver = np.concatenate([p.eval_receiver + o for p, o in zip(plans, r_off)])
+        out.eval_count = np.concatenate([p.eval_count for p in plans])
+        out.receiver_corners_t = np.ascontiguousarray(out.receiver_corners.T)
+        out._scatter_index = np.concatenate([out.eval_vertex, out.receiver_corners_t.reshape(-1)])
+        out.num_pairs = sum(p.num_pairs for p in plans)
+        out.num_evaluations = sum(p.num_evaluations for p in plans)
+        return out
+
     def evaluate(self, vertices: np.ndarray, sigma: float, need_grad: bool = True,
                  local: bool = False) -> tuple[float, np.ndarray | None]:
         """xi and its gradient. ``vertices`` is the full (V, 3) mesh, or (S, 3) when ``local``.
@@ -237,6 +254,11 @@ class PenaltyPlan:
         for k in range(3):
             out[:, k] = np.bincount(idx, weights=vals[k], minlength=ns)
         return xi, out
+
+
+def _offsets(sizes) -> np.ndarray:
+    """Start of each of consecutive blocks of ``sizes``. (k,) -> (k,)"""
+    return np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64) if len(sizes) else np.zeros(0, np.int64)
 
 
 def _dot_t(a: np.ndarray, b: np.ndarray) -> np.ndarray:

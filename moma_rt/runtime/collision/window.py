@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
+from .batch import WindowBatch
 from .kinematics import FramePose, PointSet
 from .report import FrameCounter, hit_counts
 from .settings import OptimizerSettings
@@ -107,14 +108,11 @@ def window_objective(frames: list[FrameTerms], history: np.ndarray, objective, s
     base = np.stack([f.base for f in frames])
     feet = np.stack([f.feet for f in frames])[..., None]
 
+    batch = WindowBatch(frames, objective)
+
     def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
-        deltas = x.reshape(len(frames), nv, 3)
-        states, entry = [], []
-        p = np.empty_like(target)
-        for i, f in enumerate(frames):
-            states.append(f.pose.forward(deltas[i]))
-            p[i], yj = f.joints.positions(states[i])
-            entry.append(yj)
+        state = batch.forward(x.reshape(len(frames), nv, 3))
+        p = batch.joint_positions(state)
         c = p - target
         moved = p - base
         value = float(np.sum(c * c)) + float(np.sum(feet * moved * moved))
@@ -127,16 +125,9 @@ def window_objective(frames: list[FrameTerms], history: np.ndarray, objective, s
                 g_p += weight * 2.0 * _diff_adjoint(d, order)[h:]
         value *= w_pos
         g_p *= w_pos
-        grad = np.empty_like(deltas)
-        for i, f in enumerate(frames):
-            torque = f.joints.torque(states[i], entry[i], g_p[i])
-            if f.plan is not None:
-                xv, yv = f.verts.positions(states[i])
-                xi, g_x = objective.evaluate(f.plan, xv)
-                value += w_pen * xi
-                torque += f.verts.torque(states[i], yv, w_pen * g_x)
-            grad[i] = f.pose.delta_gradient(states[i], torque)
-        return value, grad.ravel()
+        torque = batch.joint_torque_of(state, p, g_p)
+        xi, t_pen = batch.penalty(state, w_pen)
+        return value + xi, batch.delta_gradient(state, torque + t_pen).ravel()
 
     return fun
 
