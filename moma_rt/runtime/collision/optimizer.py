@@ -42,7 +42,7 @@ from .window import WindowSolver, window_objective
 CAP_ROUNDS = 4
 # Ramp widths, as multiples of the settings' own, tried before the whole correction is scaled down.
 CAP_RAMP_FACTORS = (1.0, 2.0, 3.0)
-# A ramp candidate within the cap that keeps this share of the correction is taken without trying the scales.
+# A ramp candidate within the cap that removes this share of the uncapped output's pairs is taken at once.
 CAP_ENOUGH = 0.9
 
 __all__ = ["CollisionReport", "OptimizerSettings", "frame_collisions", "optimize_collisions", "window_objective_at"]
@@ -220,8 +220,8 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
     """The guarded output, or one with at most ``jerk_cap`` times the input's joint jerk (round 8), and what
     was done for the cap ("" nothing, "closed ramp xF", "scaled A" or "input").
 
-    The candidates, of which the one within the cap that keeps the most of the correction (the sum of
-    its increments' magnitudes) is returned, and the first that keeps ``CAP_ENOUGH`` of it at once:
+    The candidates, of which the one within the cap that removes the most penalised pairs is returned,
+    and the first that removes ``CAP_ENOUGH`` of what the uncapped output removes at once:
 
     1. the guard over the ``chosen`` increments again with its gaps closed (:func:`~.guard.close_gaps`: no
        bump between two frames given back close together), over the ramp's width and then 2 and 3 times it
@@ -243,14 +243,14 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
     if jerk <= cap:
         return out + ("",)
     width = settings.ramp_width(_key_step(solver))
-    whole = float(np.abs(chosen).sum())
-    best: list = []  # (share of the correction kept, output with its label) of those within the cap
+    best: list = []  # (pairs removed, output with its label) of the best candidate within the cap
+    uncapped = _pairs_removed(solver, out)
 
     def within(candidate, label: str) -> bool:
-        share = float(np.abs(candidate[0]).sum()) / whole if whole > 0 else 0.0
-        if not best or share > best[0]:
-            best[:] = [share, candidate + (label,)]
-        return share >= CAP_ENOUGH
+        removed = _pairs_removed(solver, candidate)
+        if not best or removed > best[0]:
+            best[:] = [removed, candidate + (label,)]
+        return removed >= CAP_ENOUGH * uncapped
 
     # First the guard's ramps without bumps, then wider (from counts already known where nothing changes).
     for factor in CAP_RAMP_FACTORS if width > 0 else ():
@@ -283,6 +283,13 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
     nt = out[0].shape[0]
     return (np.zeros_like(out[0]), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
             np.zeros(nt), "input")
+
+
+def _pairs_removed(solver: WindowSolver, out) -> int:
+    """Penalised pairs a guarded output removes from its input in all (the frames it changed, their input
+    counted in full once; the report counts every input frame anyway)."""
+    changed = np.flatnonzero(out[1] != KEPT_INPUT).tolist()
+    return sum(solver.input_pairs(t) for t in changed) - int(out[2][changed].sum())
 
 
 def _largest_scale_within(solver: WindowSolver, increments: np.ndarray, cap: float, steps: int = 10) -> float:
