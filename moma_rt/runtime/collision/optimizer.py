@@ -39,7 +39,7 @@ from .vertex_baseline import VertexObjective
 from .window import WindowSolver, window_objective
 
 # Rounds of scaling the whole correction down to the jerk cap and guarding it again (_jerk_capped).
-CAP_ROUNDS = 4
+CAP_ROUNDS = 2
 # Ramp widths, as multiples of the settings' own, tried before the whole correction is scaled down.
 CAP_RAMP_FACTORS = (1.0, 2.0, 3.0)
 # A ramp candidate within the cap that removes this share of the uncapped output's pairs is taken at once.
@@ -238,7 +238,8 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
     -> the tuple of :func:`_guarded` plus that label"""
     if settings.jerk_cap is None or out[0].shape[0] < 4:
         return out + ("",)
-    cap = settings.jerk_cap * _frame_jerk(solver.base_pos)
+    base = _frame_jerk(solver.base_pos)
+    cap = settings.jerk_cap * base
     jerk = _jerk_with(solver, out[0])
     if jerk <= cap:
         return out + ("",)
@@ -277,7 +278,9 @@ def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, se
         if jerk <= cap:
             within(out, f"scaled {alpha:.2f}")
             break
-        target = 1.0 + (target - 1.0) * (cap - 1.0) / (jerk - 1.0)
+        # In ratios to the input's jerk: aim the scale's excess down by the share the guard overshot, and a
+        # fifth more, so the rounds do not creep up to the cap from above.
+        target = base + 0.8 * (target - base) * (cap - base) / (jerk - base)
     if best:
         return best[1]
     nt = out[0].shape[0]
