@@ -276,3 +276,16 @@ def test_changed_settings_make_outputs_out_of_date(tmp_path, data, tiny_model):
     assert len(other.done) == 1 and not other.skipped
     mirrored = run_batch([str(src)], BatchSettings(**base, mirror=True), progress=False)
     assert len(mirrored.done) == 1 and not mirrored.skipped
+
+
+def test_an_optimised_clip_reports_its_collisions_and_what_the_jerk_cap_did(tiny_model, tmp_path):
+    # CesiumMan's own clip onto itself with the shape stage on: a short real case for the per-clip entry.
+    cesium = str(real_path("characters", "khronos", "CesiumMan.gltf"))
+    report = tmp_path / "report.json"
+    rc = retarget_main([cesium, "--target", cesium, "--out", str(tmp_path / "o"), "--model", str(tiny_model),
+                        "--method", "copy", "--report", str(report), "--quiet"])
+    done = json.loads(report.read_text())["done"]
+    assert rc == 0 and len(done) == 1
+    entry = done[0]
+    assert entry["fie_before"] > 0 and entry["fie_after"] <= entry["fie_before"]
+    assert entry["jerk_capped"] in ("", "input") or entry["jerk_capped"].split()[0] in ("closed", "scaled")

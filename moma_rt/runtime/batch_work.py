@@ -91,6 +91,7 @@ def run_job(job: Job) -> dict:
         if isinstance(rep.get("optimizer"), dict):
             o = rep["optimizer"]
             entry["fie_before"], entry["fie_after"] = o["fie_before"], o["fie_after"]
+            entry["jerk_capped"] = o.get("jerk_capped", "")
         return entry
     except MomaError as exc:
         return {"source": job.label, "error": str(exc)}
