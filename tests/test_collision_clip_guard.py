@@ -161,7 +161,7 @@ def test_the_slack_lets_a_frame_keep_a_correction_that_grazes_a_few_more_faces()
 
 def test_a_clip_the_slack_would_make_worse_is_guarded_again_without_it():
     from moma_rt.runtime.collision import OptimizerSettings
-    from moma_rt.runtime.collision.optimizer import _guarded
+    from moma_rt.runtime.collision.clip import _guarded
 
     nt = 20
     inc = np.ones((nt, 1, 3))

@@ -158,7 +158,7 @@ def _smoothing_case(chain, noise: float):
 def test_the_smoothing_widens_until_the_correction_adds_no_more_than_the_jerk_budget(chain):
     from moma_rt.runtime.collision import OptimizerSettings
     from moma_rt.runtime.collision.guard import smooth_increments
-    from moma_rt.runtime.collision.optimizer import _smoothing_choice
+    from moma_rt.runtime.collision.clip import _smoothing_choice
     from moma_rt.runtime.metrics import mean_jerk
 
     solver = _smoothing_case(chain, 0.02)
@@ -190,7 +190,7 @@ def test_settings_reject_a_jerk_budget_below_one_and_a_bad_share():
 
 def test_the_legs_of_planted_feet_get_no_correction_after_the_smoothing(chain):
     from moma_rt.runtime.collision import OptimizerSettings
-    from moma_rt.runtime.collision.optimizer import _smoothing_choice
+    from moma_rt.runtime.collision.clip import _smoothing_choice
 
     solver = _smoothing_case(chain, 0.0)
     solver.frozen = np.zeros((40, 2), dtype=bool)

@@ -21,7 +21,7 @@ Once every key frame is solved, each output frame ``t`` gets ``a_t * C_t``:
 
 So no output frame has more penalised pairs than its input frame (beyond the slack), and a frame that cannot
 keep all of its correction takes its neighbours down with it over a smooth ramp instead of standing out. The
-slack is per frame; the optimizer keeps the clip's promise (``optimizer._guarded``): where the frames it
+slack is per frame; the optimizer keeps the clip's promise (``clip._guarded``): where the frames it
 let through would leave the clip with more penalised pairs in all than its input, the clip is guarded again
 without it.
 
