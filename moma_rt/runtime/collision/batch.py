@@ -24,6 +24,7 @@ import scipy.sparse as sp
 
 from ...vectors import cross
 from .kinematics import exp_and_right_jacobian
+from .penalty import _offsets
 
 
 def _block_diagonal(blocks: list, rows: int | None = None) -> sp.csr_matrix:
@@ -54,7 +55,6 @@ class WindowBatch:
         self.joint_torque = joints.torque_matrix                            # (n, J), shared
         self.joint_weight = joints.weight                                   # (J,) ones
         with_plan = [i for i, f in enumerate(frames) if f.plan is not None]
-        self.with_plan = with_plan
         if not with_plan:
             self.plan = None
             return
@@ -63,8 +63,7 @@ class WindowBatch:
         self.vertex_z = np.concatenate([v.z for v in verts])
         self.vertex_weight = np.concatenate([v.weight for v in verts])
         sizes = [v.num_points for v in verts]
-        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        self.vertex_point = np.concatenate([v.point + s for v, s in zip(verts, starts)])
+        self.vertex_point = np.concatenate([v.point + s for v, s in zip(verts, _offsets(sizes))])
         self.gather = _block_diagonal([v.gather for v in verts])
         # Torque rows of every frame (frames without pairs get empty columns).
         by_frame = {i: v.torque_matrix for i, v in zip(with_plan, verts)}

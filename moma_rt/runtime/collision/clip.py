@@ -22,6 +22,7 @@ CAP_RAMP_FACTORS = (1.0, 2.0, 3.0)
 # A ramp candidate within the cap that removes this share of the uncapped output's pairs is taken at once.
 CAP_ENOUGH = 0.9
 
+
 def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
     """Every frame's increments, kept code and counts: the key frames' solved increments smoothed over time,
     interpolated in between, and scaled by the clip's guard (:mod:`.guard`). -> (T, n, 3), (T,), (T,), (T,),

@@ -155,16 +155,10 @@ class PenaltyPlan:
     def stack(cls, plans: list["PenaltyPlan"], sizes: list[int]) -> "PenaltyPlan":
         """One plan over the plans' local vertices laid end to end (``sizes[i]`` of plan ``i``): its xi is the
         sum of theirs (for :class:`~.batch.WindowBatch`; evaluate it with ``local=True``)."""
-        out = cls.__new__(cls)
-        v_off, r_off = _offsets(sizes), _offsets([p.receiver_corners.shape[0] for p in plans])
-        out.vertex_ids = np.arange(int(sum(sizes)))
-        out.eval_vertex = np.concatenate([p.eval_vertex + o for p, o in zip(plans, v_off)])
-        out.receiver_corners = np.concatenate([p.receiver_corners + o for p, o in zip(plans, v_off)])
-        out.eval_receiver = np.concatenate([p.eval_receiver + o for p, o in zip(plans, r_off)])
+        out = stacked_indices(cls.__new__(cls), plans, sizes)
         out.eval_count = np.concatenate([p.eval_count for p in plans])
         out.receiver_corners_t = np.ascontiguousarray(out.receiver_corners.T)
         out._scatter_index = np.concatenate([out.eval_vertex, out.receiver_corners_t.reshape(-1)])
-        out.num_pairs = sum(p.num_pairs for p in plans)
         out.num_evaluations = sum(p.num_evaluations for p in plans)
         return out
 
@@ -254,6 +248,19 @@ class PenaltyPlan:
         for k in range(3):
             out[:, k] = np.bincount(idx, weights=vals[k], minlength=ns)
         return xi, out
+
+
+def stacked_indices(out, plans: list, sizes: list[int]):
+    """Set ``out``'s index arrays (``vertex_ids``, ``eval_vertex``, ``receiver_corners``, ``eval_receiver``,
+    ``num_pairs``) to those of ``plans`` laid end to end, plan ``i`` over ``sizes[i]`` local vertices: the
+    bookkeeping :class:`PenaltyPlan` and ``VertexPlan`` share. -> out"""
+    v_off, r_off = _offsets(sizes), _offsets([p.receiver_corners.shape[0] for p in plans])
+    out.vertex_ids = np.arange(int(sum(sizes)))
+    out.eval_vertex = np.concatenate([p.eval_vertex + o for p, o in zip(plans, v_off)])
+    out.receiver_corners = np.concatenate([p.receiver_corners + o for p, o in zip(plans, v_off)])
+    out.eval_receiver = np.concatenate([p.eval_receiver + o for p, o in zip(plans, r_off)])
+    out.num_pairs = sum(p.num_pairs for p in plans)
+    return out
 
 
 def _offsets(sizes) -> np.ndarray:

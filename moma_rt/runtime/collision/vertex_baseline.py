@@ -20,7 +20,7 @@ import numpy as np
 from ...vectors import dot
 from .detect import CollisionModel
 from .parts import separable_joint_pairs
-from .penalty import _offsets, _scatter, receiver_backward, receiver_frames, separable_hits
+from .penalty import _scatter, receiver_backward, receiver_frames, separable_hits, stacked_indices
 
 
 class VertexPlan:
@@ -47,14 +47,7 @@ class VertexPlan:
     def stack(cls, plans: list["VertexPlan"], sizes: list[int]) -> "VertexPlan":
         """One plan over the plans' local points laid end to end (``sizes[i]`` of plan ``i``): its value is
         the sum of theirs (for :class:`~.batch.WindowBatch`)."""
-        out = cls.__new__(cls)
-        v_off, r_off = _offsets(sizes), _offsets([p.receiver_corners.shape[0] for p in plans])
-        out.vertex_ids = np.arange(int(sum(sizes)))
-        out.eval_vertex = np.concatenate([p.eval_vertex + o for p, o in zip(plans, v_off)])
-        out.receiver_corners = np.concatenate([p.receiver_corners + o for p, o in zip(plans, v_off)])
-        out.eval_receiver = np.concatenate([p.eval_receiver + o for p, o in zip(plans, r_off)])
-        out.num_pairs = sum(p.num_pairs for p in plans)
-        return out
+        return stacked_indices(cls.__new__(cls), plans, sizes)
 
     def evaluate(self, x: np.ndarray, sigma: float, need_grad: bool = True) -> tuple[float, np.ndarray | None]:
         """Penalty and its gradient on the local points x (S, 3)."""
