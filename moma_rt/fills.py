@@ -91,11 +91,16 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
                fallback_local: np.ndarray | None = None) -> np.ndarray:
     """Slots not ``seen`` filled from their neighbours on the chain, parents first:
 
-    1. between: a seen slot further down the chain (``spine1`` missing, ``spine2`` seen) puts the slot on
-       the slerp from its parent's rotation to that slot's, at its share of the links between;
+    1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot half
+       way on the slerp from its parent's rotation to that link's;
     2. nearest-parent: else the local rotation of the parent, when the parent's own local rotation is data
-       on the same chain (``index3`` copies ``index2``'s bend);
-    3. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
+       on the same chain (``index3`` copies ``index2``'s bend; ``spine1`` copies ``spine``'s when ``spine2``
+       is missing too, and ``spine2`` then lies half way from it to the neck by rule 1);
+    3. else between a seen slot further down the chain, at the slot's share of the links between;
+    4. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
+
+    Rule 2 before rule 3 was measured (``docs/model.md``, the fill): a spine bend is closer to the bend
+    below it than to the neck two links up, which turns with the head.
 
     Args:
         rotations: slot rotations, valid where ``seen``. (..., T, S, 4)
@@ -128,12 +133,13 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
             copy = np.zeros(rows.size, dtype=bool)
             local = np.broadcast_to(fallback, parent.shape)
         filled = quat.mul(parent, local)
-        # The first seen slot down the chain, if every link before it is unseen.
+        # The first seen slot down the chain, if every link before it is unseen: the next link (rule 1)
+        # overrides the copy, a further one (rule 3) only the fallback.
         found = np.zeros(rows.size, dtype=bool)
         for k, d in enumerate(below[s]):
             if d < 0:
                 break
-            hit = np.flatnonzero(~found & seen[rows, d])
+            hit = np.flatnonzero(~found & seen[rows, d] & ((k == 0) | ~copy))
             if hit.size:
                 filled[hit] = quat.slerp(parent[hit], out[rows[hit], :, d], 1.0 / (k + 2))
             found |= seen[rows, d]

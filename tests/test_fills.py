@@ -105,20 +105,47 @@ def test_nearest_parent_copies_the_bend_of_the_last_link_down_a_chain():
     np.testing.assert_array_equal(out[:, seen], rot[:, seen])
 
 
-def test_a_missing_middle_link_lies_between_its_neighbours():
-    """spine1 and spine2 missing, neck seen: they sit at 1/3 and 2/3 of the slerp from spine to neck, which
-    is exact for a spine bending evenly."""
-    t = 4
+def even_spine(t: int, bend_per_link: np.ndarray) -> np.ndarray:
+    """Identity everywhere but the spine, bending by the same angle at every link from the hips up. (T, S, 4)"""
     axis = np.broadcast_to([1.0, 0.0, 0.0], (t, 3))
-    bend = np.linspace(0.1, 0.5, t)
     rot = np.broadcast_to(quat.identity(), (t, S, 4)).copy()
     for k, name in enumerate(("spine", "spine1", "spine2", "neck")):
-        rot[:, idx(name)] = quat.from_axis_angle(axis, bend * (k + 1))
+        rot[:, idx(name)] = quat.from_axis_angle(axis, bend_per_link * (k + 1))
+    return rot
+
+
+def test_a_missing_link_with_the_next_one_seen_lies_half_way():
+    """spine1 missing, spine2 seen: half way on the slerp, exact for a spine bending evenly."""
+    t = 4
+    rot = even_spine(t, np.linspace(0.1, 0.5, t))
+    seen = np.ones(S, dtype=bool)
+    seen[idx("spine1")] = False
+    out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
+    same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
+
+
+def test_two_missing_spine_links_take_the_spine_bend_then_lie_half_way_to_the_neck():
+    """spine1 and spine2 missing, neck seen: spine1 bends as spine does, spine2 lies half way from it to the
+    neck; both exact for a spine bending evenly."""
+    t = 5
+    rot = even_spine(t, np.linspace(0.1, 0.4, t))
     seen = np.ones(S, dtype=bool)
     seen[[idx("spine1"), idx("spine2")]] = False
     out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
     same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
     same_rotation(out[:, idx("spine2")], rot[:, idx("spine2")])
+
+
+def test_a_gap_with_no_bend_above_it_lies_on_the_slerp_to_the_next_seen_link():
+    """spine, spine1 and spine2 missing: no bend to copy (the hips have no parent), so they lie at 1/4, 2/4
+    and 3/4 of the way from the hips to the neck."""
+    t = 3
+    rot = even_spine(t, np.linspace(0.1, 0.3, t))
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("spine"), idx("spine1"), idx("spine2")]] = False
+    out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
+    for name in ("spine", "spine1", "spine2"):
+        same_rotation(out[:, idx(name)], rot[:, idx(name)])
 
 
 def test_nothing_on_the_chain_falls_back_to_rest_or_to_the_given_mean_pose():
