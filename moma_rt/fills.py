@@ -91,16 +91,17 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
                fallback_local: np.ndarray | None = None) -> np.ndarray:
     """Slots not ``seen`` filled from their neighbours on the chain, parents first:
 
-    1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot half
-       way on the slerp from its parent's rotation to that link's;
+    1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot on
+       the slerp from its nearest seen ancestor to that link, at its share of the links between;
     2. nearest-parent: else the local rotation of the parent, when the parent's own local rotation is data
        on the same chain (``index3`` copies ``index2``'s bend; ``spine1`` copies ``spine``'s when ``spine2``
-       is missing too, and ``spine2`` then lies half way from it to the neck by rule 1);
-    3. else between a seen slot further down the chain, at the slot's share of the links between;
+       is missing too, and ``spine2`` is then 2/3 of the way from ``spine`` to the neck by rule 1);
+    3. else between a seen slot further down the chain, the same way;
     4. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
 
-    Rule 2 before rule 3 was measured (``docs/model.md``, the fill): a spine bend is closer to the bend
-    below it than to the neck two links up, which turns with the head.
+    Rule 2 before rule 3, and rule 1 from the seen ancestor rather than from a filled parent, were measured
+    on training and held-out clips (``docs/model.md``, the fill): a spine bend is closer to the bend below it
+    than to the neck two links up, which turns with the head.
 
     Args:
         rotations: slot rotations, valid where ``seen``. (..., T, S, 4)
@@ -118,11 +119,16 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     below = chain_children(slots)
     # Whether a slot's local rotation is data (seen, or filled from seen slots on its chain).
     has_data = seen.copy()
+    # Per slot, its nearest seen ancestor (itself when seen) and the links from there.
+    anchor = np.broadcast_to(np.arange(seen.shape[1]), seen.shape).copy()
+    depth = np.zeros(seen.shape, dtype=np.int64)
     for s in range(slots.num_slots):
         p = int(slots.parents[s])
         rows = np.flatnonzero(~seen[:, s])
         if p < 0 or rows.size == 0:
             continue
+        anchor[rows, s] = anchor[rows, p]
+        depth[rows, s] = depth[rows, p] + 1
         fallback = quat.identity() if fallback_local is None else np.asarray(fallback_local[s], dtype=np.float64)
         parent = out[rows, :, p]
         if same[s]:
@@ -141,7 +147,9 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
                 break
             hit = np.flatnonzero(~found & seen[rows, d] & ((k == 0) | ~copy))
             if hit.size:
-                filled[hit] = quat.slerp(parent[hit], out[rows[hit], :, d], 1.0 / (k + 2))
+                r, links = rows[hit], depth[rows[hit], s]
+                share = (links / (links + k + 1))[:, None, None]
+                filled[hit] = quat.slerp(out[r, :, anchor[r, s]], out[r, :, d], share)
             found |= seen[rows, d]
         has_data[rows, s] = copy | found
         out[rows, :, s] = filled

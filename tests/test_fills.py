@@ -124,9 +124,9 @@ def test_a_missing_link_with_the_next_one_seen_lies_half_way():
     same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
 
 
-def test_two_missing_spine_links_take_the_spine_bend_then_lie_half_way_to_the_neck():
-    """spine1 and spine2 missing, neck seen: spine1 bends as spine does, spine2 lies half way from it to the
-    neck; both exact for a spine bending evenly."""
+def test_two_missing_spine_links_take_the_spine_bend_and_the_share_of_the_way_to_the_neck():
+    """spine1 and spine2 missing, neck seen: spine1 bends as spine does, spine2 lies 2/3 of the way from
+    spine to the neck; both exact for a spine bending evenly."""
     t = 5
     rot = even_spine(t, np.linspace(0.1, 0.4, t))
     seen = np.ones(S, dtype=bool)
@@ -134,6 +134,13 @@ def test_two_missing_spine_links_take_the_spine_bend_then_lie_half_way_to_the_ne
     out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
     same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
     same_rotation(out[:, idx("spine2")], rot[:, idx("spine2")])
+    # Any pose: spine1 continues spine's bend; spine2 lies on the slerp from spine (seen) to the neck, not
+    # from the copied spine1.
+    rot = random_rotations((t, S), seed=9)
+    out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
+    hips, spine, neck = (rot[:, idx(n)] for n in ("hips", "spine", "neck"))
+    same_rotation(out[:, idx("spine1")], quat.mul(spine, quat.mul(quat.conj(hips), spine)))
+    same_rotation(out[:, idx("spine2")], quat.slerp(spine, neck, np.full((t, 1), 2.0 / 3.0)))
 
 
 def test_a_gap_with_no_bend_above_it_lies_on_the_slerp_to_the_next_seen_link():
