@@ -25,6 +25,12 @@ import numpy as np
 from . import quat
 from .slots import SlotSet
 
+# Rule 2 of chain_fill on fingers: how much of the parent link's bend a copied finger link takes, from the
+# mean pose (0) to the parent's own bend (1). Measured in docs/model.md ("Finger links: the fill"); the
+# spine keeps the whole bend (1), which measured better there.
+FINGER_BEND_SHARE = 0.5
+
+
 def same_chain_as_parent(slots: SlotSet) -> np.ndarray:
     """Per slot, whether its parent slot lies on the same chain and has a parent of its own (so it has a
     local rotation to copy). (S,) bool"""
@@ -91,17 +97,17 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
                fallback_local: np.ndarray | None = None) -> np.ndarray:
     """Slots not ``seen`` filled from their neighbours on the chain, parents first:
 
-    1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot on
-       the slerp from its nearest seen ancestor to that link, at its share of the links between;
+    1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot half
+       way on the slerp from its parent's rotation to that link's;
     2. nearest-parent: else the local rotation of the parent, when the parent's own local rotation is data
        on the same chain (``index3`` copies ``index2``'s bend; ``spine1`` copies ``spine``'s when ``spine2``
-       is missing too, and ``spine2`` is then 2/3 of the way from ``spine`` to the neck by rule 1);
-    3. else between a seen slot further down the chain, the same way;
+       is missing too, and ``spine2`` then lies half way from it to the neck by rule 1); a finger's copy
+       is shrunk toward ``fallback_local`` (``FINGER_BEND_SHARE``);
+    3. else between a seen slot further down the chain, at the slot's share of the links between;
     4. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
 
-    Rule 2 before rule 3, and rule 1 from the seen ancestor rather than from a filled parent, were measured
-    on training and held-out clips (``docs/model.md``, the fill): a spine bend is closer to the bend below it
-    than to the neck two links up, which turns with the head.
+    Rule 2 before rule 3, and the finger share, were chosen by the training loss on training windows
+    (``docs/model.md``, the fill).
 
     Args:
         rotations: slot rotations, valid where ``seen``. (..., T, S, 4)
@@ -119,21 +125,19 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     below = chain_children(slots)
     # Whether a slot's local rotation is data (seen, or filled from seen slots on its chain).
     has_data = seen.copy()
-    # Per slot, its nearest seen ancestor (itself when seen) and the links from there.
-    anchor = np.broadcast_to(np.arange(seen.shape[1]), seen.shape).copy()
-    depth = np.zeros(seen.shape, dtype=np.int64)
     for s in range(slots.num_slots):
         p = int(slots.parents[s])
         rows = np.flatnonzero(~seen[:, s])
         if p < 0 or rows.size == 0:
             continue
-        anchor[rows, s] = anchor[rows, p]
-        depth[rows, s] = depth[rows, p] + 1
         fallback = quat.identity() if fallback_local is None else np.asarray(fallback_local[s], dtype=np.float64)
         parent = out[rows, :, p]
         if same[s]:
             copy = has_data[rows, p]
             local = quat.mul(quat.conj(out[rows, :, int(slots.parents[p])]), parent)
+            if fallback_local is not None and slots.kinds[s] == "finger":
+                # A finger's copied bend, shrunk toward the mean pose (FINGER_BEND_SHARE of the way from it).
+                local = quat.slerp(np.broadcast_to(fallback, local.shape), local, FINGER_BEND_SHARE)
             local = np.where(copy[:, None, None], local, fallback)
         else:
             copy = np.zeros(rows.size, dtype=bool)
@@ -147,9 +151,7 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
                 break
             hit = np.flatnonzero(~found & seen[rows, d] & ((k == 0) | ~copy))
             if hit.size:
-                r, links = rows[hit], depth[rows[hit], s]
-                share = (links / (links + k + 1))[:, None, None]
-                filled[hit] = quat.slerp(out[r, :, anchor[r, s]], out[r, :, d], share)
+                filled[hit] = quat.slerp(parent[hit], out[rows[hit], :, d], 1.0 / (k + 2))
             found |= seen[rows, d]
         has_data[rows, s] = copy | found
         out[rows, :, s] = filled

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from moma_rt import quat
-from moma_rt.fills import (chain_children, chain_fill, heuristic_fill, mean_local_rotations, same_chain_as_parent,
+from moma_rt.fills import (FINGER_BEND_SHARE, chain_children, chain_fill, heuristic_fill, mean_local_rotations, same_chain_as_parent,
                            temporal_fill)
 from moma_rt.slots import default_slots
 
@@ -105,6 +105,38 @@ def test_nearest_parent_copies_the_bend_of_the_last_link_down_a_chain():
     np.testing.assert_array_equal(out[:, seen], rot[:, seen])
 
 
+def test_with_a_mean_pose_a_copied_finger_bend_is_shrunk_half_way_toward_it():
+    """index2 and index3 missing, a mean pose given: each takes the slerp from its mean local rotation to
+    the bend of the link above, at FINGER_BEND_SHARE; exact for a finger curled evenly at the mean pose."""
+    t = 4
+    rot = random_rotations((t, S), seed=10)
+    mean = random_rotations((S,), seed=11, scale=0.3)
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("index2_l"), idx("index3_l")]] = False
+    out = chain_fill(rot, seen, SLOTS, mean)
+    hand, index1 = rot[:, idx("hand_l")], rot[:, idx("index1_l")]
+    local1 = quat.mul(quat.conj(hand), index1)
+    share = np.full((t, 1), FINGER_BEND_SHARE)
+    index2 = quat.mul(index1, quat.slerp(np.broadcast_to(mean[idx("index2_l")], (t, 4)), local1, share))
+    same_rotation(out[:, idx("index2_l")], index2)
+    local2 = quat.mul(quat.conj(index1), index2)
+    same_rotation(out[:, idx("index3_l")],
+                  quat.mul(index2, quat.slerp(np.broadcast_to(mean[idx("index3_l")], (t, 4)), local2, share)))
+    # A finger curled evenly, at the mean pose: the fill is the truth.
+    even = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), 0.4)
+    mean[[idx("index2_l"), idx("index3_l")]] = even
+    rot[:, idx("index1_l")] = quat.mul(hand, np.broadcast_to(even, (t, 4)))
+    out = chain_fill(rot, seen, SLOTS, mean)
+    same_rotation(out[:, idx("index2_l")], quat.mul(rot[:, idx("index1_l")], np.broadcast_to(even, (t, 4))))
+    same_rotation(out[:, idx("index3_l")], quat.mul(out[:, idx("index2_l")], np.broadcast_to(even, (t, 4))))
+    # The spine keeps its whole bend with a mean pose too.
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("spine1"), idx("spine2")]] = False
+    out = chain_fill(rot, seen, SLOTS, mean)
+    spine, hips = rot[:, idx("spine")], rot[:, idx("hips")]
+    same_rotation(out[:, idx("spine1")], quat.mul(spine, quat.mul(quat.conj(hips), spine)))
+
+
 def even_spine(t: int, bend_per_link: np.ndarray) -> np.ndarray:
     """Identity everywhere but the spine, bending by the same angle at every link from the hips up. (T, S, 4)"""
     axis = np.broadcast_to([1.0, 0.0, 0.0], (t, 3))
@@ -124,9 +156,9 @@ def test_a_missing_link_with_the_next_one_seen_lies_half_way():
     same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
 
 
-def test_two_missing_spine_links_take_the_spine_bend_and_the_share_of_the_way_to_the_neck():
-    """spine1 and spine2 missing, neck seen: spine1 bends as spine does, spine2 lies 2/3 of the way from
-    spine to the neck; both exact for a spine bending evenly."""
+def test_two_missing_spine_links_take_the_spine_bend_then_lie_half_way_to_the_neck():
+    """spine1 and spine2 missing, neck seen: spine1 bends as spine does, spine2 lies half way from it to the
+    neck; both exact for a spine bending evenly."""
     t = 5
     rot = even_spine(t, np.linspace(0.1, 0.4, t))
     seen = np.ones(S, dtype=bool)
@@ -134,13 +166,13 @@ def test_two_missing_spine_links_take_the_spine_bend_and_the_share_of_the_way_to
     out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
     same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
     same_rotation(out[:, idx("spine2")], rot[:, idx("spine2")])
-    # Any pose: spine1 continues spine's bend; spine2 lies on the slerp from spine (seen) to the neck, not
-    # from the copied spine1.
+    # Any pose: spine1 continues spine's bend, not the slerp toward the neck two links up.
     rot = random_rotations((t, S), seed=9)
     out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
     hips, spine, neck = (rot[:, idx(n)] for n in ("hips", "spine", "neck"))
-    same_rotation(out[:, idx("spine1")], quat.mul(spine, quat.mul(quat.conj(hips), spine)))
-    same_rotation(out[:, idx("spine2")], quat.slerp(spine, neck, np.full((t, 1), 2.0 / 3.0)))
+    spine1 = quat.mul(spine, quat.mul(quat.conj(hips), spine))
+    same_rotation(out[:, idx("spine1")], spine1)
+    same_rotation(out[:, idx("spine2")], quat.slerp(spine1, neck, np.full((t, 1), 0.5)))
 
 
 def test_a_gap_with_no_bend_above_it_lies_on_the_slerp_to_the_next_seen_link():
@@ -153,6 +185,21 @@ def test_a_gap_with_no_bend_above_it_lies_on_the_slerp_to_the_next_seen_link():
     out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
     for name in ("spine", "spine1", "spine2"):
         same_rotation(out[:, idx(name)], rot[:, idx(name)])
+
+
+def test_a_link_left_at_its_fallback_is_where_the_slerp_below_it_starts():
+    """upper_arm .. middle2 missing, middle3 seen: upper_arm (nothing seen within four links) takes the
+    fallback; lower_arm is 1/5 of the way from that fallback to middle3, not from the clavicle."""
+    t = 3
+    rot = random_rotations((t, S), seed=12)
+    mean = random_rotations((S,), seed=13, scale=0.3)
+    gone = ["upper_arm_r", "lower_arm_r", "hand_r", "middle1_r", "middle2_r"]
+    seen = np.ones(S, dtype=bool)
+    seen[[idx(n) for n in gone]] = False
+    out = chain_fill(rot, seen, SLOTS, mean)
+    upper = quat.mul(rot[:, idx("clavicle_r")], np.broadcast_to(mean[idx("upper_arm_r")], (t, 4)))
+    same_rotation(out[:, idx("upper_arm_r")], upper)
+    same_rotation(out[:, idx("lower_arm_r")], quat.slerp(upper, rot[:, idx("middle3_r")], np.full((t, 1), 0.2)))
 
 
 def test_nothing_on_the_chain_falls_back_to_rest_or_to_the_given_mean_pose():
