@@ -26,7 +26,7 @@ from . import quat
 from .slots import SlotSet
 
 # Rule 2 of chain_fill on fingers: how much of the parent link's bend a copied finger link takes, from the
-# mean pose (0) to the parent's own bend (1). Measured in docs/model.md ("Finger links: the fill"); the
+# mean pose (0) to the parent's own bend (1). Measured in docs/model.md ("The fill of missing links"); the
 # spine keeps the whole bend (1), which measured better there.
 FINGER_BEND_SHARE = 0.5
 
