@@ -315,3 +315,41 @@ def test_missing_matplotlib_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(MomaError, match="matplotlib"):
         figures.pyplot()
+
+
+def test_p1_spine_links_fill_continues_the_spine_bend_on_a_real_clip(data):
+    """Xbot's idle (a training clip) without spine1 and spine2: the input fill bends spine1 as spine bends
+    (so its removed-joint error is nearest-parent's), and it beats stop 14's fill there (both links on the
+    slerp from spine to the neck, which turns with the head) and nearest-parent on all joints."""
+    from moma_rt.canonical import canonical_rig
+    from moma_rt.evaluation.context import copy_hips, joint_positions, position_mse
+    from moma_rt.evaluation.slot_fills import model_input_fill, nearest_parent_fill
+    from moma_rt.io import load_motion
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    warnings.simplefilter("ignore", UserWarning)
+    full = load_motion(data / "characters/mixamo/Xbot.glb", clip="idle").resample(30.0)
+    rig = canonical_rig(full.skeleton, motion=full)
+    removed = protocols.p1_removed_joints(rig, protocols.P1_VARIANTS["spine links"])
+    kept = [j for j in range(full.skeleton.num_joints) if j not in set(removed)]
+    poor = remove_joints(full, [full.skeleton.names[j] for j in removed])
+    oracle = SlotMapping(poor.skeleton, SLOTS, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
+    poor_rig = canonical_rig(poor.skeleton, oracle, motion=poor)
+    rot = poor_rig.slot_rotations(poor)
+    hips = copy_hips(poor, poor_rig, rig)
+    masked = np.broadcast_to(~poor_rig.present, rot.shape[:2])
+    spine, neck = rot[:, SLOTS.index("spine")], rot[:, SLOTS.index("neck")]
+    before = model_input_fill(rot, masked, SLOTS, None, SLOTS.index("hips"))
+    for k, name in enumerate(("spine1", "spine2")):
+        before[:, SLOTS.index(name)] = quat.slerp(spine, neck, np.full((len(rot), 1), (k + 1) / 3.0))
+    fills = {"input": model_input_fill(rot, masked, SLOTS, None, SLOTS.index("hips")),
+             "nearest-parent": nearest_parent_fill(rot, poor_rig.present, SLOTS), "stop 14": before}
+    truth = joint_positions(full)
+    err = {}
+    for name, r in fills.items():
+        p = joint_positions(rig.to_motion(r, hips, full.fps))
+        err[name] = (position_mse(p, truth, rig.height, joints=removed), position_mse(p, truth, rig.height))
+    assert err["input"][0] == pytest.approx(err["nearest-parent"][0], rel=1e-9)
+    assert err["input"][0] < err["stop 14"][0]
+    assert err["input"][1] < err["nearest-parent"][1]
