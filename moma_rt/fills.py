@@ -29,6 +29,9 @@ from .slots import SlotSet
 # mean pose (0) to the parent's own bend (1). Measured in docs/model.md ("The fill of missing links"); the
 # spine keeps the whole bend (1), which measured better there.
 FINGER_BEND_SHARE = 0.5
+# Rule 1 of chain_fill with a mean pose: how far a missing link lies from its parent's estimate (0) toward
+# its child's (1). Chosen on training windows (docs/model.md, "A mean-corrected between").
+BETWEEN_CHILD_SHARE = 0.7
 
 
 def same_chain_as_parent(slots: SlotSet) -> np.ndarray:
@@ -150,7 +153,15 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
             if d < 0:
                 break
             hit = np.flatnonzero(~found & seen[rows, d] & ((k == 0) | ~copy))
-            if hit.size:
+            if hit.size and k == 0 and fallback_local is not None:
+                # Two estimates of the slot: its parent's rotation times its mean local rotation, and its
+                # child's times the inverse of the child's; BETWEEN_CHILD_SHARE of the way to the second.
+                mean = np.asarray(fallback_local, dtype=np.float64)
+                from_parent = quat.mul(parent[hit], np.broadcast_to(mean[s], parent[hit].shape))
+                child = out[rows[hit], :, d]
+                from_child = quat.mul(child, np.broadcast_to(quat.conj(mean[d]), child.shape))
+                filled[hit] = quat.slerp(from_parent, from_child, BETWEEN_CHILD_SHARE)
+            elif hit.size:
                 filled[hit] = quat.slerp(parent[hit], out[rows[hit], :, d], 1.0 / (k + 2))
             found |= seen[rows, d]
         has_data[rows, s] = copy | found

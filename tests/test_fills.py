@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from moma_rt import quat
-from moma_rt.fills import (FINGER_BEND_SHARE, chain_children, chain_fill, heuristic_fill, mean_local_rotations, same_chain_as_parent,
-                           temporal_fill)
+from moma_rt.fills import (BETWEEN_CHILD_SHARE, FINGER_BEND_SHARE, chain_children, chain_fill,
+                           heuristic_fill, mean_local_rotations, same_chain_as_parent, temporal_fill)
 from moma_rt.slots import default_slots
 
 SLOTS = default_slots()
@@ -153,6 +153,27 @@ def test_a_missing_link_with_the_next_one_seen_lies_half_way():
     seen = np.ones(S, dtype=bool)
     seen[idx("spine1")] = False
     out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS)
+    same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
+
+
+def test_with_a_mean_pose_a_missing_link_lies_between_what_its_parent_and_its_child_say():
+    """spine1 missing, spine2 seen, a mean pose given: spine1 is on the slerp from spine times spine1's mean
+    local rotation to spine2 times the inverse of spine2's, at BETWEEN_CHILD_SHARE; exact for a spine at
+    its mean pose, whatever the hips do."""
+    t = 4
+    mean = random_rotations((S,), seed=14, scale=0.3)
+    rot = random_rotations((t, S), seed=15)
+    seen = np.ones(S, dtype=bool)
+    seen[idx("spine1")] = False
+    out = chain_fill(rot, seen, SLOTS, mean)
+    spine, spine2 = rot[:, idx("spine")], rot[:, idx("spine2")]
+    from_parent = quat.mul(spine, np.broadcast_to(mean[idx("spine1")], (t, 4)))
+    from_child = quat.mul(spine2, np.broadcast_to(quat.conj(mean[idx("spine2")]), (t, 4)))
+    same_rotation(out[:, idx("spine1")], quat.slerp(from_parent, from_child, np.full((t, 1), BETWEEN_CHILD_SHARE)))
+    # At the mean pose both estimates are the truth.
+    rot[:, idx("spine1")] = quat.mul(spine, np.broadcast_to(mean[idx("spine1")], (t, 4)))
+    rot[:, idx("spine2")] = quat.mul(rot[:, idx("spine1")], np.broadcast_to(mean[idx("spine2")], (t, 4)))
+    out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS, mean)
     same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
 
 
