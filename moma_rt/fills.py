@@ -101,7 +101,9 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     """Slots not ``seen`` filled from their neighbours on the chain, parents first:
 
     1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot half
-       way on the slerp from its parent's rotation to that link's;
+       way on the slerp from its parent's rotation to that link's; with ``fallback_local``, on the slerp
+       from what the parent says (its rotation times the slot's mean local rotation) to what the link says
+       (its rotation times the inverse of its own), ``BETWEEN_CHILD_SHARE`` of the way;
     2. nearest-parent: else the local rotation of the parent, when the parent's own local rotation is data
        on the same chain (``index3`` copies ``index2``'s bend; ``spine1`` copies ``spine``'s when ``spine2``
        is missing too, and ``spine2`` then lies half way from it to the neck by rule 1); a finger's copy
@@ -109,8 +111,8 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     3. else between a seen slot further down the chain, at the slot's share of the links between;
     4. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
 
-    Rule 2 before rule 3, and the finger share, were chosen by the training loss on training windows
-    (``docs/model.md``, the fill).
+    Rule 2 before rule 3 and both shares were chosen by the training loss on training windows
+    (``docs/model.md``, "The fill of missing links").
 
     Args:
         rotations: slot rotations, valid where ``seen``. (..., T, S, 4)
