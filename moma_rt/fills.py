@@ -106,7 +106,7 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
        (its rotation times the inverse of its own), ``BETWEEN_CHILD_SHARE`` of the way;
     2. nearest-parent: else the local rotation of the parent, when the parent's own local rotation is data
        on the same chain (``index3`` copies ``index2``'s bend; ``spine1`` copies ``spine``'s when ``spine2``
-       is missing too, and ``spine2`` then lies half way from it to the neck by rule 1); a finger's copy
+       is missing too, and ``spine2`` then lies between it and the neck by rule 1); a finger's copy
        is shrunk toward ``fallback_local`` (``FINGER_BEND_SHARE``);
     3. else between a seen slot further down the chain, at the slot's share of the links between;
     4. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
@@ -128,6 +128,7 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     seen = np.broadcast_to(np.asarray(seen, dtype=bool), lead + q.shape[-2:-1]).reshape(out.shape[0], -1)
     same = same_chain_as_parent(slots)
     below = chain_children(slots)
+    mean = None if fallback_local is None else np.asarray(fallback_local, dtype=np.float64)
     # Whether a slot's local rotation is data (seen, or filled from seen slots on its chain).
     has_data = seen.copy()
     for s in range(slots.num_slots):
@@ -135,12 +136,12 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
         rows = np.flatnonzero(~seen[:, s])
         if p < 0 or rows.size == 0:
             continue
-        fallback = quat.identity() if fallback_local is None else np.asarray(fallback_local[s], dtype=np.float64)
+        fallback = quat.identity() if mean is None else mean[s]
         parent = out[rows, :, p]
         if same[s]:
             copy = has_data[rows, p]
             local = quat.mul(quat.conj(out[rows, :, int(slots.parents[p])]), parent)
-            if fallback_local is not None and slots.kinds[s] == "finger":
+            if mean is not None and slots.kinds[s] == "finger":
                 # A finger's copied bend, shrunk toward the mean pose (FINGER_BEND_SHARE of the way from it).
                 local = quat.slerp(np.broadcast_to(fallback, local.shape), local, FINGER_BEND_SHARE)
             local = np.where(copy[:, None, None], local, fallback)
@@ -155,10 +156,9 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
             if d < 0:
                 break
             hit = np.flatnonzero(~found & seen[rows, d] & ((k == 0) | ~copy))
-            if hit.size and k == 0 and fallback_local is not None:
+            if hit.size and k == 0 and mean is not None:
                 # Two estimates of the slot: its parent's rotation times its mean local rotation, and its
                 # child's times the inverse of the child's; BETWEEN_CHILD_SHARE of the way to the second.
-                mean = np.asarray(fallback_local, dtype=np.float64)
                 from_parent = quat.mul(parent[hit], np.broadcast_to(mean[s], parent[hit].shape))
                 child = out[rows[hit], :, d]
                 from_child = quat.mul(child, np.broadcast_to(quat.conj(mean[d]), child.shape))

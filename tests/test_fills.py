@@ -197,8 +197,9 @@ def test_two_missing_spine_links_take_the_spine_bend_then_lie_half_way_to_the_ne
 
 
 def test_a_gap_with_no_bend_above_it_lies_on_the_slerp_to_the_next_seen_link():
-    """spine, spine1 and spine2 missing: no bend to copy (the hips have no parent), so they lie at 1/4, 2/4
-    and 3/4 of the way from the hips to the neck."""
+    """spine, spine1 and spine2 missing: spine has no bend to copy (the hips have no parent), so it lies 1/4
+    of the way from the hips to the neck; spine1 then continues its bend and spine2 lies half way to the
+    neck. Exact for a spine bending evenly."""
     t = 3
     rot = even_spine(t, np.linspace(0.1, 0.3, t))
     seen = np.ones(S, dtype=bool)
