@@ -104,6 +104,33 @@ def test_one_settings_object_owns_lambda(chain):
             optimize_collisions(m, chain, **bad)
 
 
+def test_penalty_scale_weighs_only_the_penalty(chain):
+    # The objective is lam * s * xi / F + (1 - lam) * (position terms): linear in s, the rest unchanged.
+    from moma_rt.runtime.collision.optimizer import window_objective_at
+
+    m = bend_motion(chain, [60.0, 65.0])
+    x = np.random.default_rng(0).normal(0.0, 0.05, 3 * (chain.skeleton.num_joints - 1))
+    funs = {s: window_objective_at(m, chain, 1, penalty_scale=s)[0] for s in (0.5, 1.0, 2.0)}
+    (f05, g05), (f1, g1), (f2, g2) = (funs[s](x) for s in (0.5, 1.0, 2.0))
+    penalty, grad_penalty = f2 - f1, g2 - g1
+    assert penalty > 0 and np.linalg.norm(grad_penalty) > 0
+    assert np.isclose(f05, f1 - 0.5 * penalty, rtol=1e-9)
+    assert np.allclose(g05, g1 - 0.5 * grad_penalty, rtol=1e-7, atol=1e-12)
+    for bad in (0.0, -1.0):
+        with pytest.raises(InvalidDataError):
+            optimize_collisions(m, chain, penalty_scale=bad)
+
+
+def test_a_smaller_penalty_scale_keeps_the_motion_closer(chain):
+    # Less weight on the penalty: the solver stops nearer the reference (and still removes collisions).
+    m = bend_motion(chain, [62.0, 64.0, 66.0, 68.0])
+    out_hi, rep_hi = optimize_collisions(m, chain, penalty_scale=1.0)
+    out_lo, rep_lo = optimize_collisions(m, chain, penalty_scale=0.05)
+    h = chain.height()
+    assert mse(out_lo, m, h) < mse(out_hi, m, h)
+    assert rep_lo.collisions_after.sum() < rep_lo.collisions_before.sum()
+
+
 def test_retargeter_optimizer_options_cannot_override_lambda():
     import moma_rt
     from moma_rt.errors import MomaError

@@ -205,8 +205,10 @@ def test_feet_named_by_slot_keep_their_contacts_on_a_rig_of_node_names(data):
     base = moma_rt.Retargeter().retarget(agree, c, optimize=False).motion
     model = build_collision_model(c, rig)
     skate = metrics.foot_skate(base, feet=feet)
-    kept, _ = optimize_collisions(base, c, model=model, variable_joints=variable_joints(rig), foot_joints=feet)
-    by_name, _ = optimize_collisions(base, c, model=model, variable_joints=variable_joints(rig))
+    # The stronger penalty of rounds 3-8 (penalty_scale 1) moves the legs most, so the control shows the slide.
+    kept, _ = optimize_collisions(base, c, model=model, variable_joints=variable_joints(rig), foot_joints=feet,
+                                  penalty_scale=1.0)
+    by_name, _ = optimize_collisions(base, c, model=model, variable_joints=variable_joints(rig), penalty_scale=1.0)
     assert metrics.foot_skate(kept, feet=feet) <= 1.05 * skate
     assert metrics.foot_skate(by_name, feet=feet) > 1.5 * skate
     # The Retargeter passes them itself.

@@ -17,6 +17,11 @@ class OptimizerSettings:
 
     Attributes:
         lam: weight of the penalty against the joint-position terms, in (0, 1).
+        penalty_scale: the unit of the penalty against the joint-position terms: the objective weighs
+            ``lam * penalty_scale * xi / F`` against ``(1 - lam) * MSE`` (MSE in heights squared). The paper's
+            λ = 0.7 removes 68% of the colliding faces at +14% MSE; with a scale of 1 our λ = 0.7 pushed much
+            harder than that (+40% to +540% MSE against the source on the bench), hence the calibration
+            (round 9 in ``docs/collision.md``).
         method: "face" (conic field on face pairs) or "vertex" (the per-vertex baseline).
         sigma: cone height of the field.
         pair_set: which pairs the face penalty holds: "near" (every box-overlapping pair of the joint pairs
@@ -73,6 +78,7 @@ class OptimizerSettings:
 
     lam: float = DEFAULT_LAMBDA
     method: str = "face"
+    penalty_scale: float = 0.2
     sigma: float = 0.01
     pair_set: str = "near"
     reach: float | None = 0.5
@@ -111,7 +117,7 @@ class OptimizerSettings:
             raise bad("method", "'face' or 'vertex'")
         if self.pair_set not in ("near", "colliding"):
             raise bad("pair_set", "'near' or 'colliding'")
-        for name in ("sigma", "max_angle", "step_bound", "solve_fps"):
+        for name in ("penalty_scale", "sigma", "max_angle", "step_bound", "solve_fps"):
             if not getattr(self, name) > 0:
                 raise bad(name, "positive")
         for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height", "smooth_frames",

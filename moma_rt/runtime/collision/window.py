@@ -3,7 +3,7 @@ inside the objective.
 
 For the frames ``t`` of a window (at the solve rate), lengths divided by the character's height::
 
-    L = sum_t [ lam xi_t / F + (1 - lam) (MSE_t + FOOT_t) ]
+    L = sum_t [ lam s xi_t / F + (1 - lam) (MSE_t + FOOT_t) ]
         + (1 - lam) [ w_v sum |c_t - c_{t-1}|^2 + w_a sum |c_t - 2 c_{t-1} + c_{t-2}|^2 ] / J
 
 - ``c_t``: the frame's correction, its joint positions minus the root-aligned reference's (J, 3); the
@@ -11,7 +11,8 @@ For the frames ``t`` of a window (at the solve rate), lengths divided by the cha
   and out instead of popping, and a frame without collisions gets a correction only through its neighbours;
 - ``MSE_t``: mean over joints of ``|c_t|^2``; ``FOOT_t``: ``foot_weight`` times the mean over joints of the
   squared displacement of the feet that are planted in the input frame (they stay where the input put them);
-- ``xi_t``: the penalty (face or vertex) of the frame's pair set, ``F`` its normaliser.
+- ``xi_t``: the penalty (face or vertex) of the frame's pair set, ``F`` its normaliser (the faces), ``s`` the
+  settings' ``penalty_scale``.
 
 Variables: rotation-vector increments on the variable joints of every frame of the window, bounded by
 ``max_angle``; one solve moves them at most ``step_bound`` (a trust region). Each frame's pair set is detected
@@ -100,7 +101,7 @@ def window_objective(frames: list[FrameTerms], history: np.ndarray, objective, s
     lam = settings.lam
     nj = frames[0].target.shape[0]
     nv = frames[0].pose.variable.shape[0]
-    w_pen = lam / objective.normaliser
+    w_pen = lam * settings.penalty_scale / objective.normaliser
     w_pos = (1.0 - lam) / nj
     wv, wa = settings.velocity_weight, settings.acceleration_weight
     h = history.shape[0]
