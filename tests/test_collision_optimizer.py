@@ -131,6 +131,18 @@ def test_a_smaller_penalty_scale_keeps_the_motion_closer(chain):
     assert rep_lo.collisions_after.sum() < rep_lo.collisions_before.sum()
 
 
+def test_pair_tolerance_share_stops_a_window_after_its_first_solve(chain):
+    # With a share of half the frame's first count, the second solve of each window is skipped.
+    m = bend_motion(chain, [62.0, 64.0, 66.0, 68.0])
+    _, full = optimize_collisions(m, chain, pair_tolerance_share=0.0)
+    _, early = optimize_collisions(m, chain, pair_tolerance_share=0.5)
+    assert early.iterations.sum() < full.iterations.sum()
+    assert early.collisions_after.sum() < early.collisions_before.sum()
+    for bad in (-0.1, 1.0):
+        with pytest.raises(InvalidDataError):
+            optimize_collisions(m, chain, pair_tolerance_share=bad)
+
+
 def test_retargeter_optimizer_options_cannot_override_lambda():
     import moma_rt
     from moma_rt.errors import MomaError

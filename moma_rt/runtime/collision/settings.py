@@ -33,7 +33,9 @@ class OptimizerSettings:
         step_bound: trust region of one solve: each component moves at most this far from where it starts.
         redetect: solves per window at most (three times as many on the first frame, which starts cold);
             a detection precedes each, the committed frames are verified by the guard.
-        pair_tolerance: after a window's first solve, stop once no frame has more than this many pairs.
+        pair_tolerance, pair_tolerance_share: after a window's first solve, stop once no frame has more than
+            ``max(pair_tolerance, floor(pair_tolerance_share * n0))`` pairs, ``n0`` its pairs before the window's
+            first solve (a second solve for the last 2% costs as much as the first; round 9).
         window: frames solved jointly (at the solve rate).
         overlap: frames of a window solved again by the next one (the look-ahead that lets a correction
             ramp in before a contact begins).
@@ -78,7 +80,7 @@ class OptimizerSettings:
 
     lam: float = DEFAULT_LAMBDA
     method: str = "face"
-    penalty_scale: float = 0.2
+    penalty_scale: float = 0.2  # round 9: 1 -> 0.2 (docs/collision.md)
     sigma: float = 0.01
     pair_set: str = "near"
     reach: float | None = 0.5
@@ -87,6 +89,7 @@ class OptimizerSettings:
     step_bound: float = 0.1
     redetect: int = 2
     pair_tolerance: int = 2
+    pair_tolerance_share: float = 0.02  # round 9
     window: int = 8
     overlap: int = 2
     solve_fps: float = 30.0
@@ -133,8 +136,9 @@ class OptimizerSettings:
             raise bad("jerk_budget", "1 or more")
         if self.jerk_cap is not None and not self.jerk_cap >= 1.0:
             raise bad("jerk_cap", "1 or more, or None")
-        if not 0.0 <= self.guard_share < 1.0:
-            raise bad("guard_share", "in [0, 1)")
+        for name in ("guard_share", "pair_tolerance_share"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise bad(name, "in [0, 1)")
         for name in ("redetect", "pair_tolerance", "guard_slack"):
             if int(getattr(self, name)) < 0:
                 raise bad(name, "0 or more")

@@ -313,7 +313,8 @@ class WindowSolver:
                 break
             if counts.max() == 0 and (r > 0 or (not np.any(self.delta[ks]) and not np.any(history))):
                 break
-            if r > 0 and counts.max() <= s.pair_tolerance:
+            tolerance = np.maximum(s.pair_tolerance, np.floor(s.pair_tolerance_share * self.first_pairs[ks]))
+            if r > 0 and np.all(counts <= tolerance):
                 break
             if last_total is not None:
                 # A frame that slid out of its pair set into clearly more pairs restarts from its best candidate.
