@@ -96,6 +96,7 @@ def test_one_settings_object_owns_lambda(chain):
     m = bend_motion(chain, [60.0, 65.0])
     _, rep = optimize_collisions(m, chain, lam=0.4)
     assert rep.lam == 0.4 and rep.settings.lam == 0.4 and rep.summary()["lam"] == 0.4
+    assert rep.summary()["penalty_scale"] == OptimizerSettings().penalty_scale
     _, rep = optimize_collisions(m, chain, settings=OptimizerSettings(lam=0.3), window=4, overlap=1)
     assert rep.lam == 0.3 and rep.settings.window == 4
     assert OptimizerSettings().lam == DEFAULT_LAMBDA

@@ -65,7 +65,9 @@ class CollisionReport:
     def summary(self) -> dict[str, float]:
         """Means over frames, and how many output frames kept part of their correction or the input."""
         kept = np.zeros(self.ms_per_frame.shape[0], dtype=np.int64) if self.kept is None else self.kept
-        return dict(method=self.method, lam=self.lam, frames=int(self.ms_per_frame.shape[0]),
+        settings = self.settings or OptimizerSettings()
+        return dict(method=self.method, lam=self.lam, penalty_scale=settings.penalty_scale,
+                    frames=int(self.ms_per_frame.shape[0]),
                     collisions_before=float(np.mean(self.collisions_before)),
                     collisions_after=float(np.mean(self.collisions_after)),
                     fie_before=float(np.mean(self.fie_before)), fie_after=float(np.mean(self.fie_after)),
