@@ -34,8 +34,8 @@ class OptimizerSettings:
         redetect: solves per window at most (three times as many on the first frame, which starts cold);
             a detection precedes each, the committed frames are verified by the guard.
         pair_tolerance, pair_tolerance_share: after a window's first solve, stop once no frame has more than
-            ``max(pair_tolerance, floor(pair_tolerance_share * n0))`` pairs, ``n0`` its pairs before the window's
-            first solve (a second solve for the last 2% costs as much as the first; round 9).
+            ``max(pair_tolerance, floor(pair_tolerance_share * n0))`` pairs, ``n0`` the pairs of its first
+            detection (a second solve for the last 2% costs as much as the first; round 9).
         window: frames solved jointly (at the solve rate).
         overlap: frames of a window solved again by the next one (the look-ahead that lets a correction
             ramp in before a contact begins).
