@@ -353,3 +353,26 @@ def test_p1_spine_links_fill_continues_the_spine_bend_on_a_real_clip(data):
     assert err["input"][0] == pytest.approx(err["nearest-parent"][0], rel=1e-9)
     assert err["input"][0] < err["stop 14"][0]
     assert err["input"][1] < err["nearest-parent"][1]
+
+
+def test_p3_mse_aligns_on_the_hips_not_on_a_ground_root(data):
+    """The Wizard's joint 0 is a ground control (``Root``) its own clips keep still; the Retargeter moves it
+    with the hips. Aligned on joint 0, copying its *Punch* onto itself read as a large error on every joint;
+    aligned on the hips only the right shoulder's animated translation is left."""
+    import moma_rt
+    from moma_rt.canonical import canonical_rig
+    from moma_rt.evaluation.context import position_mse
+    from moma_rt.evaluation.p3_shape import _row_metrics
+
+    path = data / "characters/quaternius/Wizard.glb"
+    c = moma_rt.load_character(path)
+    punch = moma_rt.load_motion(path, clip="Punch")
+    rig = canonical_rig(c.skeleton, deform_joints=c)
+    copy = moma_rt.Retargeter().retarget(punch, c, method="copy", optimize=False).motion
+    from moma_rt.runtime.retargeter import foot_joints
+
+    row = _row_metrics(copy, punch, rig, np.zeros(punch.num_frames), foot_joints(rig))
+    body = np.union1d([0], np.flatnonzero(rig.mapping.joint_slots >= 0))
+    on_root = position_mse(copy.fk()[1][:, body], punch.fk()[1][:, body], rig.height)
+    assert c.skeleton.names[0] == "Root" and rig.mapping.joint_for("hips") != 0
+    assert row["mse"] < 0.25 * on_root and row["mse"] < 1e-3

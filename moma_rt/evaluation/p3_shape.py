@@ -25,14 +25,18 @@ COLLISION_BINS = (0, 1, 10, 50, 200)
 
 
 def _row_metrics(out: Motion, reference: Motion, rig: CanonicalRig, fie_frames: np.ndarray, feet) -> dict:
-    """Table 1 columns of one motion. MSE and jitter are over the joints that fill a slot (the root kept for
-    the alignment): helpers (IK targets, weapon sockets) follow their parent in a retargeted clip, but move
-    on their own in a clip on its own rig, and would measure the helpers, not the body."""
+    """Table 1 columns of one motion. MSE and jitter are over the joints that fill a slot: helpers (IK
+    targets, weapon sockets) follow their parent in a retargeted clip, but move on their own in a clip on its
+    own rig, and would measure the helpers, not the body. The MSE is aligned on the hips joint, not on joint
+    0: a rig's root can be a ground control (the Wizard's ``Root``) that its own clips keep still while the
+    Retargeter moves it with the hips. Jitter keeps the root among its joints (stop 15's definition)."""
     p, r = joint_positions(out), joint_positions(reference)
-    body = np.flatnonzero(rig.mapping.joint_slots >= 0)
-    body = np.union1d([0], body)
+    slot_joints = np.flatnonzero(rig.mapping.joint_slots >= 0)
+    hips = rig.mapping.joint_for("hips")
+    aligned = np.concatenate([[hips], slot_joints[slot_joints != hips]])
+    mse = position_mse(p[:, aligned], r[:, aligned], rig.height)
+    body = np.union1d([0], slot_joints)
     p, r = p[:, body], r[:, body]
-    mse = position_mse(p, r, rig.height)
     fie = float(np.mean(fie_frames))
     return {"mse": mse, "fie": fie, "sce": metrics.sce(mse, fie),
             "jitter": finite_or_none(metrics.jitter(p, r, fps=out.fps)) if out.num_frames >= 4 else None,
