@@ -147,7 +147,6 @@ class PenaltyPlan:
         self.eval_receiver = recv_local.reshape(-1)
         self.eval_count = count.astype(np.float64)
         self.receiver_corners_t = np.ascontiguousarray(self.receiver_corners.T)
-        self._scatter_index = np.concatenate([self.eval_vertex, self.receiver_corners_t.reshape(-1)])
         self.num_pairs = pairs.shape[0] if n else 0
         self.num_evaluations = n
 
@@ -158,7 +157,6 @@ class PenaltyPlan:
         out = stacked_indices(cls.__new__(cls), plans, sizes)
         out.eval_count = np.concatenate([p.eval_count for p in plans])
         out.receiver_corners_t = np.ascontiguousarray(out.receiver_corners.T)
-        out._scatter_index = np.concatenate([out.eval_vertex, out.receiver_corners_t.reshape(-1)])
         out.num_evaluations = sum(p.num_evaluations for p in plans)
         return out
 
@@ -211,26 +209,34 @@ class PenaltyPlan:
         s_safe = np.where(inside_cone, s, 1.0)
         denom = rad_e * s_safe
         d = rl / denom
-        active = inside_cone & (d < 1.0)
-        ps, dps = psi(h, sigma)
-        phi = np.where(active, (1.0 - d) * ps, 0.0)
+        # Most evaluations lie outside their cone (a tenth are inside on Xbot's hands in its hips): the field
+        # and the backward pass run on the active ones only, in their order, so the sums are the same.
+        k = np.flatnonzero(inside_cone & (d < 1.0))
+        nrec = rc.shape[1]
+        ns = xt.shape[1]
+        ps, dps = psi(h[k], sigma)
+        d_k = d[k]
+        phi = np.zeros(h.shape[0])
+        phi[k] = (1.0 - d_k) * ps
         cnt = self.eval_count
         xi = float(np.dot(phi * cnt, phi))
         if not need_grad:
             return xi, None
-        g_phi = 2.0 * phi * cnt
+        if k.size == 0:
+            return xi, np.zeros((ns, 3))
+        phi_k, n_k, e_k, rad_k, r_k = phi[k], n_e[:, k], e[:, k], rad[:, k], r[k]
+        g_phi = 2.0 * phi_k * cnt[k]
         g_d = -g_phi * ps
-        g_h = g_phi * (1.0 - d) * dps + g_d * d / (s_safe * sigma)
-        g_rl = g_d / denom
-        g_radius_e = -g_d * d / rad_e
-        g_rad = (g_rl / np.maximum(rl, 1e-300)) * rad
-        g_h = g_h - _dot_t(g_rad, n_e)
-        g_e = g_rad + g_h * n_e
-        g_normal_e = -h * g_rad + g_h * e
-        nrec = rc.shape[1]
-        g_centre = _scatter_t(r, -g_e, nrec)
-        g_normal = _scatter_t(r, g_normal_e, nrec)
-        g_radius = np.bincount(r, weights=g_radius_e, minlength=nrec)
+        g_h = g_phi * (1.0 - d_k) * dps + g_d * d_k / (s_safe[k] * sigma)
+        g_rl = g_d / denom[k]
+        g_radius_e = -g_d * d_k / rad_e[k]
+        g_rad = (g_rl / np.maximum(rl[k], 1e-300)) * rad_k
+        g_h = g_h - _dot_t(g_rad, n_k)
+        g_e = g_rad + g_h * n_k
+        g_normal_e = -h[k] * g_rad + g_h * e_k
+        g_centre = _scatter_t(r_k, -g_e, nrec)
+        g_normal = _scatter_t(r_k, g_normal_e, nrec)
+        g_radius = np.bincount(r_k, weights=g_radius_e, minlength=nrec)
         # Back through normal = N / |N|, centre = a + q / (2 nn), radius = |q| / (2 nn).
         g_big_n = (g_normal - _dot_t(g_normal, normal) * normal) / nl
         g_q = g_centre / two_nn + (g_radius / (two_nn * np.maximum(ql, 1e-300))) * q
@@ -241,8 +247,7 @@ class PenaltyPlan:
         g_w = uu * g_m - 2.0 * _dot_t(g_m, u) * w + _cross_t(g_big_n, u)
         g_u = -ww * g_m + 2.0 * _dot_t(g_m, w) * u + _cross_t(w, g_big_n)
         g_a = g_centre - g_u - g_w
-        ns = xt.shape[1]
-        idx = self._scatter_index
+        idx = np.concatenate([self.eval_vertex[k], self.receiver_corners_t.reshape(-1)])
         vals = np.concatenate([g_e, g_a, g_u, g_w], axis=1)
         out = np.empty((ns, 3))
         for k in range(3):
