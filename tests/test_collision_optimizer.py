@@ -12,6 +12,11 @@ from moma_rt.runtime.collision.guard import within_slack
 from moma_rt.runtime.collision.synthetic import bend_motion, capsule_chain
 from moma_rt.runtime.metrics import mse
 
+# The capsule chain bent into itself collides deeply (FIE 10-18%); the default unit (penalty_scale 0.001,
+# calibrated on P3's real characters, docs/collision.md round 10) keeps the motion first and leaves most of
+# it, so the tests of what the solver can do run at round 9's stronger unit.
+DEEP = 0.2
+
 
 @pytest.fixture(scope="module")
 def chain():
@@ -24,7 +29,7 @@ def test_lazy_runtime_entry_point_is_the_optimizer():
 
 def test_bent_chain_collisions_are_mostly_removed(chain):
     m = bend_motion(chain, np.linspace(58, 72, 6))
-    out, rep = optimize_collisions(m, chain)
+    out, rep = optimize_collisions(m, chain, penalty_scale=DEEP)
     assert rep.collisions_before.min() > 0
     assert rep.fie_after.mean() < 0.35 * rep.fie_before.mean()
     assert out.num_frames == m.num_frames and np.array_equal(out.root_positions, m.root_positions)
@@ -135,13 +140,27 @@ def test_a_smaller_penalty_scale_keeps_the_motion_closer(chain):
 def test_pair_tolerance_share_stops_a_window_after_its_first_solve(chain):
     # With a share of half the frame's first count, the second solve of each window is skipped.
     m = bend_motion(chain, [62.0, 64.0, 66.0, 68.0])
-    _, full = optimize_collisions(m, chain, pair_tolerance_share=0.0)
-    _, early = optimize_collisions(m, chain, pair_tolerance_share=0.5)
+    _, full = optimize_collisions(m, chain, pair_tolerance_share=0.0, penalty_scale=DEEP)
+    _, early = optimize_collisions(m, chain, pair_tolerance_share=0.5, penalty_scale=DEEP)
     assert early.iterations.sum() < full.iterations.sum()
     assert early.collisions_after.sum() < early.collisions_before.sum()
     for bad in (-0.1, 1.0):
         with pytest.raises(InvalidDataError):
             optimize_collisions(m, chain, pair_tolerance_share=bad)
+
+
+def test_min_progress_stops_a_window_whose_solve_removed_little(chain):
+    # A window solves again only if its last solve removed min_progress of its pairs: asking for all of them
+    # stops every window after one solve; 0 turns the stop off.
+    m = bend_motion(chain, [62.0, 64.0, 66.0, 68.0])
+    _, off = optimize_collisions(m, chain, min_progress=0.0, pair_tolerance_share=0.0, penalty_scale=DEEP)
+    _, strict = optimize_collisions(m, chain, min_progress=0.999, pair_tolerance_share=0.0, penalty_scale=DEEP)
+    assert strict.iterations.sum() < off.iterations.sum()
+    assert strict.collisions_after.sum() < strict.collisions_before.sum()
+    assert np.all(within_slack(strict.collisions_after, strict.collisions_before, strict.settings))
+    for bad in (-0.1, 1.0):
+        with pytest.raises(InvalidDataError):
+            optimize_collisions(m, chain, min_progress=bad)
 
 
 def test_retargeter_optimizer_options_cannot_override_lambda():
@@ -249,16 +268,16 @@ def test_the_jerk_cap_scales_the_whole_correction_down_and_gives_the_input_back_
     from moma_rt.runtime.metrics import jitter
 
     m = bend_motion(chain, 65 + 7 * np.sin(np.linspace(0, 3 * np.pi, 16)))
-    free, free_rep = optimize_collisions(m, chain, jerk_cap=None)
+    free, free_rep = optimize_collisions(m, chain, jerk_cap=None, penalty_scale=DEEP)
     assert jitter(free, m) > 1.03  # the uncapped correction adds jerk on this clip
-    capped, rep = optimize_collisions(m, chain, jerk_cap=1.02)
+    capped, rep = optimize_collisions(m, chain, jerk_cap=1.02, penalty_scale=DEEP)
     assert jitter(capped, m) <= 1.02
     # Part of the correction is kept, and the guard's promise still holds on every frame.
     assert free_rep.collisions_after.sum() < rep.collisions_after.sum() < rep.collisions_before.sum()
     assert np.all(rep.kept == KEPT_CHECKED)
     assert np.all(within_slack(rep.collisions_after, rep.collisions_before, rep.settings))
     # A cap no correction can meet gives the input back, to the bit.
-    same, rep = optimize_collisions(m, chain, jerk_cap=1.0)
+    same, rep = optimize_collisions(m, chain, jerk_cap=1.0, penalty_scale=DEEP)
     assert np.array_equal(same.rotations, m.rotations) and np.all(rep.kept == KEPT_INPUT)
 
 
@@ -272,8 +291,8 @@ def test_settings_reject_a_jerk_cap_below_one():
 
 def test_the_report_says_what_the_jerk_cap_did(chain):
     m = bend_motion(chain, 65 + 7 * np.sin(np.linspace(0, 3 * np.pi, 16)))
-    assert optimize_collisions(m, chain, jerk_cap=None)[1].jerk_capped == ""
-    rep = optimize_collisions(m, chain, jerk_cap=1.02)[1]
+    assert optimize_collisions(m, chain, jerk_cap=None, penalty_scale=DEEP)[1].jerk_capped == ""
+    rep = optimize_collisions(m, chain, jerk_cap=1.02, penalty_scale=DEEP)[1]
     assert rep.jerk_capped.startswith("scaled ") and 0.0 < float(rep.jerk_capped.split()[1]) < 1.0
     assert rep.summary()["jerk_capped"] == rep.jerk_capped
-    assert optimize_collisions(m, chain, jerk_cap=1.0)[1].jerk_capped == "input"
+    assert optimize_collisions(m, chain, jerk_cap=1.0, penalty_scale=DEEP)[1].jerk_capped == "input"

@@ -165,13 +165,17 @@ def test_optimizer_removes_most_collisions_on_a_real_walk(data):
     c = _character(path)
     m = _motion(path, "walk").slice(0, 6)
     model = _model(path, hands=True)
+    # The default keeps the motion first (round 10: 26% of the FIE removed here at 1.4e-6 displacement)...
     out, rep = optimize_collisions(m, c, model=model)
     assert out.num_frames == 6 and out.skeleton is m.skeleton
     assert np.array_equal(out.root_positions, m.root_positions)
     assert rep.collisions_before.mean() > 50
-    assert rep.fie_after.mean() < 0.5 * rep.fie_before.mean()
-    # The temporal terms trade a little displacement for smoothness (window solver: 1.1e-3, per-frame: < 1e-3).
-    assert mse(out, m, c.height()) < 1.5e-3
+    assert rep.fie_after.mean() < 0.9 * rep.fie_before.mean()
+    assert mse(out, m, c.height()) < 1e-4
+    # ... and round 9's stronger unit removes most of it (80%) at a larger move.
+    strong, srep = optimize_collisions(m, c, model=model, penalty_scale=0.2)
+    assert srep.fie_after.mean() < 0.5 * srep.fie_before.mean()
+    assert mse(out, m, c.height()) < mse(strong, m, c.height()) < 1.5e-3
     # Joints that are not variable keep their input rotations (fingers, leaves).
     fingers = [j for j, n in enumerate(c.skeleton.names) if "Index" in n]
     assert np.allclose(out.rotations[:, fingers], m.rotations[:, fingers])

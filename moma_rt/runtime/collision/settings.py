@@ -20,8 +20,9 @@ class OptimizerSettings:
         penalty_scale: the unit of the penalty against the joint-position terms: the objective weighs
             ``lam * penalty_scale * xi / F`` against ``(1 - lam) * MSE`` (MSE in heights squared). The paper's
             λ = 0.7 removes 68% of the colliding faces at +14% MSE; with a scale of 1 our λ = 0.7 pushed much
-            harder than that (+40% to +540% MSE against the source on the bench), hence the calibration
-            (round 9 in ``docs/collision.md``).
+            harder than that (+40% to +540% MSE against the source on the bench). 0.001 puts λ = 0.7 at the
+            paper's point on P3 (65-71% of the FIE removed at +6% to +13% MSE on the isomorphic and
+            non-homeomorphic pairs; round 10 in ``docs/collision.md``).
         method: "face" (conic field on face pairs) or "vertex" (the per-vertex baseline).
         sigma: cone height of the field.
         pair_set: which pairs the face penalty holds: "near" (every box-overlapping pair of the joint pairs
@@ -36,6 +37,10 @@ class OptimizerSettings:
         pair_tolerance, pair_tolerance_share: after a window's first solve, stop once no frame has more than
             ``max(pair_tolerance, floor(pair_tolerance_share * n0))`` pairs, ``n0`` the pairs of its first
             detection (a second solve for the last 2% costs as much as the first; round 9).
+        min_progress: after a window's solve, the next one runs only if the solve removed at least this share
+            of the window's penalised pairs (its detection before against after); a weak penalty reaches its
+            balance with the motion terms in one solve, and further solves found as many pairs again
+            (round 10; 0 turns the stop off).
         window: frames solved jointly (at the solve rate).
         overlap: frames of a window solved again by the next one (the look-ahead that lets a correction
             ramp in before a contact begins).
@@ -80,7 +85,7 @@ class OptimizerSettings:
 
     lam: float = DEFAULT_LAMBDA
     method: str = "face"
-    penalty_scale: float = 0.2  # round 9: 1 -> 0.2 (docs/collision.md)
+    penalty_scale: float = 0.001  # round 9: 1 -> 0.2; round 10: 0.2 -> 0.001 (docs/collision.md)
     sigma: float = 0.01
     pair_set: str = "near"
     reach: float | None = 0.5
@@ -90,6 +95,7 @@ class OptimizerSettings:
     redetect: int = 2
     pair_tolerance: int = 2
     pair_tolerance_share: float = 0.02  # round 9
+    min_progress: float = 0.25  # round 10
     window: int = 8
     overlap: int = 2
     solve_fps: float = 30.0
@@ -136,7 +142,7 @@ class OptimizerSettings:
             raise bad("jerk_budget", "1 or more")
         if self.jerk_cap is not None and not self.jerk_cap >= 1.0:
             raise bad("jerk_cap", "1 or more, or None")
-        for name in ("guard_share", "pair_tolerance_share"):
+        for name in ("guard_share", "pair_tolerance_share", "min_progress"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise bad(name, "in [0, 1)")
         for name in ("redetect", "pair_tolerance", "guard_slack"):

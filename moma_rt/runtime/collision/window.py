@@ -316,13 +316,16 @@ class WindowSolver:
             tolerance = np.maximum(s.pair_tolerance, np.floor(s.pair_tolerance_share * self.first_pairs[ks]))
             if r > 0 and np.all(counts <= tolerance):
                 break
+            # A solve that removed little has met the motion terms' balance: another finds as many pairs again.
+            if r > 0 and s.min_progress > 0 and counts.sum() > (1.0 - s.min_progress) * last_counts.sum():
+                break
             if last_total is not None:
                 # A frame that slid out of its pair set into clearly more pairs restarts from its best candidate.
                 worse = totals > WORSE_FACTOR * last_total + WORSE_MARGIN
                 for k in ks[worse].tolist():
                     self.delta[k] = self.best[k]
                     self.detect(k)
-            last_total = totals
+            last_total, last_counts = totals, counts
             it, ev = self.solve(ks, history)
             iters, evals = iters + it, evals + ev
         return iters, evals
