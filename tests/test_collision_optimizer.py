@@ -163,6 +163,49 @@ def test_min_progress_stops_a_window_whose_solve_removed_little(chain):
             optimize_collisions(m, chain, min_progress=bad)
 
 
+def test_a_solve_that_kept_most_of_its_penalty_ends_the_window_without_a_detection(chain, monkeypatch):
+    # The penalty after a solve over the penalty before tells the min_progress stop first: a solve that kept
+    # more than 1 - min_progress of it ends its window at once, with no detection of the frames it moved.
+    from moma_rt.runtime.collision import window as W
+
+    events = []
+    for name in ("run_window", "solve", "detect"):
+        orig = getattr(W.WindowSolver, name)
+
+        def spy(self, *a, _orig=orig, _name=name):
+            out = _orig(self, *a)
+            events.append((_name, out[2] if _name == "solve" else None))
+            return out
+        monkeypatch.setattr(W.WindowSolver, name, spy)
+    m = bend_motion(chain, [62.0, 64.0, 66.0, 68.0, 70.0, 71.0, 72.0, 70.0, 68.0, 66.0])
+    for progress in (0.999, 0.0):
+        events.clear()
+        optimize_collisions(m, chain, min_progress=progress, pair_tolerance_share=0.0, penalty_scale=DEEP)
+        # Calls are recorded as they return: a window's own detections and solves come before its entry.
+        after_solve = [events[i + 1][0] for i, e in enumerate(events[:-1]) if e[0] == "solve"]
+        ratios = [e[1] for e in events if e[0] == "solve"]
+        assert ratios and all(r >= 0 or np.isnan(r) for r in ratios)
+        if progress:
+            stopped = [nxt for nxt, r in zip(after_solve, ratios) if r > 1.0 - progress]
+            assert stopped and all(nxt == "run_window" for nxt in stopped)
+        else:
+            assert "detect" in after_solve
+
+
+def test_window_penalty_is_the_objective_penalty_term(chain):
+    from moma_rt.runtime.collision.optimizer import window_objective_at
+
+    m = bend_motion(chain, [66.0, 68.0])
+    fun, n, _ = window_objective_at(m, chain, 0, 2, penalty_scale=0.5)
+    x0 = np.zeros(2 * n * 3)
+    xi = fun.penalty(x0)
+    # At zero increments the motion terms vanish: the objective is lam * scale * xi / F.
+    assert xi > 0
+    assert np.isclose(fun(x0)[0], 0.7 * 0.5 * xi / chain.num_faces, rtol=1e-12)
+    x1 = np.full_like(x0, 0.05)
+    assert fun.penalty(x1) != xi
+
+
 def test_retargeter_optimizer_options_cannot_override_lambda():
     import moma_rt
     from moma_rt.errors import MomaError

@@ -117,6 +117,17 @@ class WindowBatch:
         g = (weight * g_x)[self.vertex_point] * self.vertex_weight[:, None]
         return weight * xi, self._torque(self.vertex_torque, state, y, g)
 
+    def penalty_value(self, deltas: np.ndarray) -> float:
+        """The frames' penalty (unweighted) under ``deltas`` (W, n, 3), without its gradient."""
+        if self.plan is None:
+            return 0.0
+        state = self.forward(deltas)
+        a = self.vertex_anchor
+        rot = state["rot"].reshape(-1, 3, 3)
+        pos = state["pos"].reshape(-1, 3)
+        y = np.einsum("nij,nj->ni", rot[a], self.vertex_z) + pos[a]
+        return float(self.objective.evaluate(self.plan, self.gather @ y, need_grad=False)[0])
+
     def delta_gradient(self, state, torque: np.ndarray) -> np.ndarray:
         """World torques (W, n, 3) to gradients on the increments (W, n, 3)."""
         n = self.num_variable

@@ -38,9 +38,10 @@ class OptimizerSettings:
             ``max(pair_tolerance, floor(pair_tolerance_share * n0))`` pairs, ``n0`` the pairs of its first
             detection (a second solve for the last 2% costs as much as the first; round 9).
         min_progress: after a window's solve, the next one runs only if the solve removed at least this share
-            of the window's penalised pairs (its detection before against after); a weak penalty reaches its
-            balance with the motion terms in one solve, and further solves found as many pairs again
-            (round 10; 0 turns the stop off).
+            of the window's penalty (its value before against after, told without a detection) and then of
+            its penalised pairs (its detection before against after); a weak penalty reaches its balance
+            with the motion terms in one solve, and further solves found as many pairs again (round 10;
+            0 turns the stop off).
         window: frames solved jointly (at the solve rate).
         overlap: frames of a window solved again by the next one (the look-ahead that lets a correction
             ramp in before a contact begins).

@@ -17,7 +17,8 @@ For the frames ``t`` of a window (at the solve rate), lengths divided by the cha
 Variables: rotation-vector increments on the variable joints of every frame of the window, bounded by
 ``max_angle``; one solve moves them at most ``step_bound`` (a trust region). Each frame's pair set is detected
 at its current increments and held fixed within one L-BFGS-B solve; detection and solve repeat up to
-``redetect`` times per window, each round's pairs joining the sets. A frame a solve left with clearly more pairs
+``redetect`` times per window, each round's pairs joining the sets, while a solve removes ``min_progress`` of
+the penalty (known without a detection) and then of the pairs. A frame a solve left with clearly more pairs
 than it started with slid out of its pair set and restarts from its best checked candidate. Windows overlap by
 ``overlap`` frames: those are solved again, warm started, by the next window, and only the others are
 committed, as solved; the guard over the whole clip (:mod:`.guard`) then smooths them over time and scales them
@@ -130,6 +131,7 @@ def window_objective(frames: list[FrameTerms], history: np.ndarray, objective, s
         xi, t_pen = batch.penalty(state, w_pen)
         return value + xi, batch.delta_gradient(state, torque + t_pen).ravel()
 
+    fun.penalty = lambda x: batch.penalty_value(x.reshape(len(frames), nv, 3))
     return fun
 
 
@@ -197,6 +199,9 @@ class WindowSolver:
             return bool(self.input_count[t] >= k)
         if self._input_lower[t] >= k:
             return True
+        if self.settings.measure:
+            # The report counts the input in full anyway: one full count instead of a partial one and then that.
+            return self.input_pairs(t) >= k
         n, full = self.counter.at_least(t, self.counter.motion.rotations[t], k)
         self.detections[t] += 1
         if full:
@@ -267,8 +272,9 @@ class WindowSolver:
             out.append(f)
         return out
 
-    def solve(self, ks: np.ndarray, history: np.ndarray) -> tuple[int, int]:
-        """One L-BFGS-B solve of the window's increments from where they are. -> iterations, evaluations"""
+    def solve(self, ks: np.ndarray, history: np.ndarray) -> tuple[int, int, float]:
+        """One L-BFGS-B solve of the window's increments from where they are. -> iterations, evaluations,
+        and the penalty after over the penalty before (nan when there was none)"""
         s = self.settings
         fun = window_objective(self.prepare(ks), history, self.objective, s)
         x0 = self.delta[ks].ravel()
@@ -287,7 +293,9 @@ class WindowSolver:
         res = minimize(scaled, x0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
                        options=dict(maxiter=s.max_iter, maxcor=10, ftol=_FTOL, gtol=_GTOL))
         self.delta[ks] = res.x.reshape(self.delta[ks].shape)
-        return int(res.nit), int(res.nfev)
+        xi0 = fun.penalty(x0)
+        ratio = fun.penalty(res.x) / xi0 if xi0 > 0 else float("nan")
+        return int(res.nit), int(res.nfev), ratio
 
     def history(self, first: int) -> np.ndarray:
         """Corrections of the (up to two) committed key frames before ``first``. (h, J, 3)"""
@@ -326,8 +334,12 @@ class WindowSolver:
                     self.delta[k] = self.best[k]
                     self.detect(k)
             last_total, last_counts = totals, counts
-            it, ev = self.solve(ks, history)
+            it, ev, kept = self.solve(ks, history)
             iters, evals = iters + it, evals + ev
+            # The same stop, told by the penalty before any detection: it costs one evaluation of the window,
+            # a detection one skinning and collision test of every frame in it.
+            if s.min_progress > 0 and kept > 1.0 - s.min_progress:
+                break
         return iters, evals
 
     def commit(self, k: int) -> None:
