@@ -308,7 +308,7 @@ class WindowSolver:
         s = self.settings
         history = self.history(int(ks[0]))
         iters = evals = 0
-        last_total = None
+        last_total = last_counts = None
         for r in range(rounds + 1):
             if r == rounds and r > 0:
                 # The commit verifies the committed frames; the next window detects its overlap frames.
