@@ -11,7 +11,6 @@ Blender reads back with our ufbx reader with the same joints, frames, fps and wo
 
 from __future__ import annotations
 
-import json
 import sys
 import warnings
 from pathlib import Path

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from moma_rt import quat
 from moma_rt.errors import InvalidDataError
 from moma_rt.runtime.collision import CollisionModel, default_variable_joints
 from moma_rt.runtime.collision.parts import (allowed_joint_pairs, hand_groups, joint_distances,

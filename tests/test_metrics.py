@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from moma_rt.errors import InvalidDataError
-from moma_rt.motion import Motion
 from moma_rt.runtime import metrics
 from moma_rt.runtime.collision.synthetic import bend_motion, capsule_chain
 from moma_rt.skeleton import Skeleton
