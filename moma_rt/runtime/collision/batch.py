@@ -109,10 +109,7 @@ class WindowBatch:
         w, n = self.num_frames, self.num_variable
         if self.plan is None:
             return 0.0, np.zeros((w, n, 3))
-        a = self.vertex_anchor
-        rot = state["rot"].reshape(-1, 3, 3)
-        pos = state["pos"].reshape(-1, 3)
-        y = np.einsum("nij,nj->ni", rot[a], self.vertex_z) + pos[a]
+        y = self._vertex_points(state)
         xi, g_x = self.objective.evaluate(self.plan, self.gather @ y)
         g = (weight * g_x)[self.vertex_point] * self.vertex_weight[:, None]
         return weight * xi, self._torque(self.vertex_torque, state, y, g)
@@ -121,12 +118,15 @@ class WindowBatch:
         """The frames' penalty (unweighted) under ``deltas`` (W, n, 3), without its gradient."""
         if self.plan is None:
             return 0.0
-        state = self.forward(deltas)
+        y = self._vertex_points(self.forward(deltas))
+        return float(self.objective.evaluate(self.plan, self.gather @ y, need_grad=False)[0])
+
+    def _vertex_points(self, state) -> np.ndarray:
+        """The stacked vertex entry points of every frame with a plan, in world space. -> (E, 3)"""
         a = self.vertex_anchor
         rot = state["rot"].reshape(-1, 3, 3)
         pos = state["pos"].reshape(-1, 3)
-        y = np.einsum("nij,nj->ni", rot[a], self.vertex_z) + pos[a]
-        return float(self.objective.evaluate(self.plan, self.gather @ y, need_grad=False)[0])
+        return np.einsum("nij,nj->ni", rot[a], self.vertex_z) + pos[a]
 
     def delta_gradient(self, state, torque: np.ndarray) -> np.ndarray:
         """World torques (W, n, 3) to gradients on the increments (W, n, 3)."""
