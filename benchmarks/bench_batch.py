@@ -23,6 +23,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from machine import describe, matmul_gflops  # noqa: E402
 
 from moma_rt.paths import data_dir  # noqa: E402
 from moma_rt.runtime.batch import BatchSettings, run_batch  # noqa: E402
@@ -77,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     cores = default_threads()
     print(f"batch: {count} Bandai clips ({frames} frames) -> {Path(target).name}, format {args.format}, "
           f"model {args.model}; {cores} cores usable")
+    print(describe())
     settings_list = [(False, 1), (False, 2)] + ([(True, 1), (True, 2)] if args.optimize else [])
     runs: dict[tuple[bool, int], list] = {k: [] for k in settings_list}
     try:
@@ -85,13 +89,15 @@ def main(argv: list[str] | None = None) -> int:
                 out = out_root / f"o{int(optimize)}_j{jobs}_{turn}"
                 s = BatchSettings(target=target, out=str(out), format=args.format, model=args.model,
                                   optimize=optimize, jobs=jobs, force=True)
+                gflops = matmul_gflops(seconds=0.5)
                 before = load()
                 t = time.perf_counter()
                 rep = run_batch([str(folder)], s, progress=False)
                 wall = time.perf_counter() - t
                 runs[(optimize, jobs)].append((wall, rep, before))
                 print(f"  turn {turn + 1}: jobs {jobs}, optimizer {'on' if optimize else 'off'}: {wall:.1f} s, "
-                      f"{len(rep.done)} done, {len(rep.failed)} failed ({before})")
+                      f"{len(rep.done)} done, {len(rep.failed)} failed ({before}; numpy fp32 matmul "
+                      f"{gflops:.0f} GFLOP/s just before)")
                 for f in rep.failed[:3]:
                     print(f"    failed: {f['source']}: {f['error'][:160]}")
                 shutil.rmtree(out, ignore_errors=True)
@@ -99,9 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(folder, ignore_errors=True)
         shutil.rmtree(out_root, ignore_errors=True)
 
-    print(f"\n[median over {repeats} turn(s)] {load()}")
+    print(f"\n[median over {repeats} turn(s)] {describe()}")
     header = ("jobs", "optimizer", "wall s", "clips/s", "frames/s", "s/clip (wall)", "s/clip (worker, median)",
-              "network s", "optimize s", "save s")
+              "network s", "optimize s", "optimize s (max)", "save s")
     rows = []
     throughput = {}
     for (optimize, jobs), items in runs.items():
@@ -110,11 +116,13 @@ def main(argv: list[str] | None = None) -> int:
         per_clip = statistics.median(d["seconds"] for d in done) if done else float("nan")
         net = statistics.median(d["stages"].get("network", 0.0) for d in done) if done else float("nan")
         opt = statistics.median(d["stages"].get("optimize", 0.0) for d in done) if done else float("nan")
+        opt_max = max(d["stages"].get("optimize", 0.0) for d in done) if done else float("nan")
         # What the worker spends outside the library call: writing the output.
         io = statistics.median(d["seconds"] - d["stages"]["total"] for d in done) if done else float("nan")
         throughput[(optimize, jobs)] = count / wall
         rows.append((jobs, "on" if optimize else "off", f"{wall:.1f}", f"{count / wall:.2f}", f"{frames / wall:.0f}",
-                     f"{wall / count:.3f}", f"{per_clip:.3f}", f"{net:.3f}", f"{opt:.3f}", f"{io:.3f}"))
+                     f"{wall / count:.3f}", f"{per_clip:.3f}", f"{net:.3f}", f"{opt:.3f}", f"{opt_max:.3f}",
+                     f"{io:.3f}"))
     widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
     for r in (header, tuple("-" * w for w in widths), *rows):
         print("  " + "  ".join(str(x).rjust(w) for x, w in zip(r, widths)))
