@@ -272,7 +272,7 @@ class CollisionModel:
             cand = self._task_candidates(boxes, pa[k:k + 1], pb[k:k + 1])
             cand = cand[~self.is_filtered(cand)]
             if cand.shape[0]:
-                found += int(np.count_nonzero(triangles_intersect(vertices[f[cand[:, 0]]], vertices[f[cand[:, 1]]])))
+                found += int(np.count_nonzero(triangles_intersect(*_corners(vertices, f, cand))))
             if found >= at_least:
                 return found, False
         return found, True
@@ -293,7 +293,7 @@ class CollisionModel:
         if cand.shape[0] == 0:
             return cand, np.zeros(0, dtype=bool)
         f = self.faces
-        hit = triangles_intersect(vertices[f[cand[:, 0]]], vertices[f[cand[:, 1]]])
+        hit = triangles_intersect(*_corners(vertices, f, cand))
         return cand, hit
 
     def _detect(self, vertices: np.ndarray, filter_rest: bool = True) -> np.ndarray:
@@ -335,7 +335,7 @@ class CollisionModel:
         cand = np.stack([np.minimum(cand[:, 0], cand[:, 1]), np.maximum(cand[:, 0], cand[:, 1])], axis=-1)
         cand = cand[~self.is_filtered(cand)]
         f = self.faces
-        pairs = cand[triangles_intersect(vertices[f[cand[:, 0]]], vertices[f[cand[:, 1]]])]
+        pairs = cand[triangles_intersect(*_corners(vertices, f, cand))]
         return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
     def faces_in_pairs(self, pairs: np.ndarray) -> np.ndarray:
@@ -426,8 +426,17 @@ def _bipartite_sweep_all(lo: np.ndarray, hi: np.ndarray, ta: np.ndarray, fa: np.
         return rep_a, rep_b
     keep = np.ones(rep_a.size, dtype=bool)
     for c in range(3):
-        keep &= (lo[c, rep_a] <= hi[c, rep_b]) & (hi[c, rep_a] >= lo[c, rep_b])
+        lo_c, hi_c = lo[c], hi[c]
+        keep &= (np.take(lo_c, rep_a) <= np.take(hi_c, rep_b)) & (np.take(hi_c, rep_a) >= np.take(lo_c, rep_b))
     return rep_a[keep], rep_b[keep]
+
+
+def _corners(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The corners of both faces of each pair. (V, 3), (F, 3), (P, 2) -> (P, 3, 3) twice
+
+    np.take gathers rows 3-4x faster than ``vertices[faces[pairs[:, 0]]]`` (the same values)."""
+    return (np.take(vertices, np.take(faces, pairs[:, 0], axis=0), axis=0),
+            np.take(vertices, np.take(faces, pairs[:, 1], axis=0), axis=0))
 
 
 def _expand(first: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -103,12 +103,13 @@ def triangles_intersect(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     idx = np.flatnonzero(straddle)
     if idx.size == 0:
         return result
-    p, q, nq, dp = p[idx], q[idx], nq[idx], dp[idx]
+    # np.take: row gathers 3-4x faster than p[idx] (the same values).
+    p, q, nq, dp = (np.take(a, idx, axis=0) for a in (p, q, nq, dp))
     np_ = cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     dq = np.einsum("nkc,nc->nk", q - p[:, :1], np_)
     straddle = ~(np.all(dq > 0, axis=1) | np.all(dq < 0, axis=1))
     keep = np.flatnonzero(straddle)
-    p, q, nq, dp, np_, dq, idx = p[keep], q[keep], nq[keep], dp[keep], np_[keep], dq[keep], idx[keep]
+    p, q, nq, dp, np_, dq, idx = (np.take(a, keep, axis=0) for a in (p, q, nq, dp, np_, dq, idx))
     hit = _edges_pierce(p, dp, q, nq) | _edges_pierce(q, dq, p, np_)
     result[idx[hit]] = True
     return result

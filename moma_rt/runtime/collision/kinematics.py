@@ -234,7 +234,7 @@ class PointSet:
     def positions(self, state: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Point positions (num_points, 3) and the unweighted entry points W_a z + P_a (E, 3)."""
         a = self.anchor
-        y = np.einsum("nij,nj->ni", state["rot"][a], self.z) + state["pos"][a]
+        y = np.einsum("nij,nj->ni", np.take(state["rot"], a, axis=0), self.z) + np.take(state["pos"], a, axis=0)
         return self.gather @ y, y
 
     def torque(self, state: dict[str, np.ndarray], entry_points: np.ndarray,

@@ -131,7 +131,7 @@ class PenaltyPlan:
         # Evaluation: corner k of face pairs[p, side] against receiver face pairs[p, 1 - side].
         intr = np.concatenate([pairs[:, 0], pairs[:, 1]])
         recv = np.repeat(np.concatenate([pairs[:, 1], pairs[:, 0]]), 3)
-        vert = faces[intr].reshape(-1)
+        vert = np.take(faces, intr, axis=0).reshape(-1)
         nf = faces.shape[0] if faces.size else 1
         combo, count = np.unique(vert * nf + recv, return_counts=True)
         vert, recv = combo // nf, combo % nf
@@ -139,7 +139,7 @@ class PenaltyPlan:
             keep = _within_reach(vertices, faces, vert, recv, sigma, reach)
             vert, recv, count = vert[keep], recv[keep], count[keep]
         recv_faces, recv_local = np.unique(recv, return_inverse=True)
-        corner_ids = faces[recv_faces]  # (R, 3) mesh vertex ids
+        corner_ids = np.take(faces, recv_faces, axis=0)  # (R, 3) mesh vertex ids
         self.vertex_ids, local = np.unique(np.concatenate([vert, corner_ids.reshape(-1)]), return_inverse=True)
         n = vert.shape[0]
         self.eval_vertex = local[:n]
@@ -183,9 +183,10 @@ class PenaltyPlan:
         :func:`receiver_backward`, on component-major (3, N) arrays: every operation then runs on
         contiguous rows, about twice as fast as on (N, 3) arrays at these sizes."""
         rc = self.receiver_corners_t
-        a = xt[:, rc[0]]
-        u = xt[:, rc[1]] - a
-        w = xt[:, rc[2]] - a
+        # np.take along axis 1 gathers 2-3x faster than fancy indexing x[:, idx] (same values).
+        a = np.take(xt, rc[0], axis=1)
+        u = np.take(xt, rc[1], axis=1) - a
+        w = np.take(xt, rc[2], axis=1) - a
         big_n = _cross_t(u, w)
         nn = _dot_t(big_n, big_n)
         nl = np.sqrt(nn)
@@ -199,8 +200,8 @@ class PenaltyPlan:
         radius = ql / two_nn
         normal = big_n / nl
         r = self.eval_receiver
-        c_e, n_e, rad_e = centre[:, r], normal[:, r], radius[r]
-        e = xt[:, self.eval_vertex] - c_e
+        c_e, n_e, rad_e = np.take(centre, r, axis=1), np.take(normal, r, axis=1), radius[r]
+        e = np.take(xt, self.eval_vertex, axis=1) - c_e
         h = _dot_t(e, n_e)
         rad = e - h * n_e
         rl = np.sqrt(_dot_t(rad, rad))
@@ -224,7 +225,8 @@ class PenaltyPlan:
             return xi, None
         if k.size == 0:
             return xi, np.zeros((ns, 3))
-        phi_k, n_k, e_k, rad_k, r_k = phi[k], n_e[:, k], e[:, k], rad[:, k], r[k]
+        phi_k, r_k = phi[k], r[k]
+        n_k, e_k, rad_k = np.take(n_e, k, axis=1), np.take(e, k, axis=1), np.take(rad, k, axis=1)
         g_phi = 2.0 * phi_k * cnt[k]
         g_d = -g_phi * ps
         g_h = g_phi * (1.0 - d_k) * dps + g_d * d_k / (s_safe[k] * sigma)
@@ -300,9 +302,9 @@ def _within_reach(vertices: np.ndarray, faces: np.ndarray, vert: np.ndarray, rec
     A vertex farther than that cannot enter the cone in one solve unless it moves more than ``reach``;
     if it does, the next detection sees the collision.
     """
-    t = vertices[faces[recv]]
+    t = np.take(vertices, np.take(faces, recv, axis=0), axis=0)
     fr = receiver_frames(t[:, 0], t[:, 1], t[:, 2])
-    e = vertices[vert] - fr["centre"]
+    e = np.take(vertices, vert, axis=0) - fr["centre"]
     h = dot(e, fr["normal"])
     rl = np.sqrt(np.maximum(dot(e, e) - h * h, 0.0))
     cone = fr["radius"] * (1.0 + np.maximum(-h, 0.0) / sigma)
