@@ -108,9 +108,11 @@ class WindowBatch:
         """``weight`` times the frames' penalty, and its torques. -> float, (W, n, 3)"""
         w, n = self.num_frames, self.num_variable
         if self.plan is None:
+            self.last_value = 0.0
             return 0.0, np.zeros((w, n, 3))
         y = self._vertex_points(state)
         xi, g_x = self.objective.evaluate(self.plan, self.gather @ y)
+        self.last_value = xi
         g = np.take(weight * g_x, self.vertex_point, axis=0) * self.vertex_weight[:, None]
         return weight * xi, self._torque(self.vertex_torque, state, y, g)
 

@@ -111,6 +111,7 @@ def window_objective(frames: list[FrameTerms], history: np.ndarray, objective, s
     feet = np.stack([f.feet for f in frames])[..., None]
 
     batch = WindowBatch(frames, objective)
+    seen: dict[bytes, float] = {}  # the unweighted penalty at the points evaluated, for fun.penalty
 
     def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
         state = batch.forward(x.reshape(len(frames), nv, 3))
@@ -129,9 +130,15 @@ def window_objective(frames: list[FrameTerms], history: np.ndarray, objective, s
         g_p *= w_pos
         torque = batch.joint_torque_of(state, p, g_p)
         xi, t_pen = batch.penalty(state, w_pen)
+        seen[np.asarray(x, dtype=np.float64).tobytes()] = batch.last_value
         return value + xi, batch.delta_gradient(state, torque + t_pen).ravel()
 
-    fun.penalty = lambda x: batch.penalty_value(x.reshape(len(frames), nv, 3))
+    def penalty(x: np.ndarray) -> float:
+        """The window's unweighted penalty at ``x``: the value ``fun`` found there, else evaluated."""
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        return seen[key] if key in seen else batch.penalty_value(x.reshape(len(frames), nv, 3))
+
+    fun.penalty = penalty
     return fun
 
 
