@@ -343,8 +343,8 @@ class WindowSolver:
             last_total, last_counts = totals, counts
             it, ev, kept = self.solve(ks, history)
             iters, evals = iters + it, evals + ev
-            # The same stop, told by the penalty before any detection: it costs one evaluation of the window,
-            # a detection one skinning and collision test of every frame in it.
+            # The same stop, told by the penalty before any detection: the solve evaluated it at both ends
+            # already, where a detection costs a skinning and collision test of every frame.
             if s.min_progress > 0 and kept > 1.0 - s.min_progress:
                 break
         return iters, evals
