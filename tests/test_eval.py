@@ -258,6 +258,9 @@ def test_quick_run_writes_every_table_and_plot(quick_run):
     for png in ("lambda_tradeoff.png", "collisions_per_frame.png", "contact_sheet.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
     assert "No isomorphic pairs" not in text and "No homeomorphic pairs" not in text
+    # Timings are printed beside the machine's matmul rate, measured in the same run (Table 5 and P4).
+    assert res["matmul_gflops_start"] > 0 and res["matmul_gflops_end"] > 0
+    assert text.count(f"numpy fp32 matmul {res['matmul_gflops_start']:.0f} GFLOP/s at the start") == 2
 
 
 def test_quick_run_numbers_are_finite_and_complete(quick_run):

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from ..errors import MomaError
 from .context import EvalContext, feet_joints, prepare_clip
+from .machine import matmul_gflops
 from .p1_cross_skeleton import P1_VARIANTS, p1_removed_joints, run_p1
 from .p2_masked import MASK_COUNTS, P2_FORMS, run_p2
 from .p3_shape import (COLLISION_BINS, ROWS, class_means, optimizer_bins, optimizer_by_target,
@@ -67,7 +68,7 @@ class EvalPlan:
 def run_all(plan: EvalPlan, ctx: EvalContext, protocols=("p1", "p2", "p3", "p4"),
             checkpoint: Path | None = None) -> dict:
     """Run the chosen protocols; returns the results dict (JSON-ready, except the ``_keep`` entry of P3)."""
-    results: dict = {"load_average_start": list(os.getloadavg())}
+    results: dict = {"load_average_start": list(os.getloadavg()), "matmul_gflops_start": matmul_gflops(seconds=0.5)}
     warnings.simplefilter("ignore", UserWarning)
     t0 = time.perf_counter()
     session = ctx.retargeter.session
@@ -94,4 +95,5 @@ def run_all(plan: EvalPlan, ctx: EvalContext, protocols=("p1", "p2", "p3", "p4")
                                plan.p3_frames)
     results["seconds"] = time.perf_counter() - t0
     results["load_average_end"] = list(os.getloadavg())
+    results["matmul_gflops_end"] = matmul_gflops(seconds=0.5)
     return results

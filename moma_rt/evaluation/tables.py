@@ -146,7 +146,7 @@ def table5(results: dict) -> str:
                        for b in bins]) + "\n"
     text += ("\n_Collisions: penalised colliding face pairs of the optimizer's input frame. Time: the optimizer's "
              "own per-frame wall time (detections and L-BFGS-B solves) on a shared CPU; load average "
-             f"{fmt(results.get('load_average_start', [0])[0], 3)} at the start._\n")
+             f"{fmt(results.get('load_average_start', [0])[0], 3)} at the start; {machine_rate(results)}._\n")
     return text
 
 
@@ -182,7 +182,15 @@ def speed_table(results: dict) -> str:
     return ("### Speed (P4)\n\n" + table(["What", "Measured"], rows)
             + f"\n\n_{p4['frames']} frames of {p4['clip']} (repeated), window {p4['window']}, {p4['windows']} "
               f"windows overlapping by half, {p4['batch_size']} windows a batch, {p4['threads']} threads; "
-              f"load average {fmt(p4['load_average'][0], 3)}._\n")
+              f"load average {fmt(p4['load_average'][0], 3)}; {machine_rate(results)}._\n")
+
+
+def machine_rate(results: dict) -> str:
+    """The numpy fp32 matmul rate measured at the start and the end of the run (timings are read against it)."""
+    a, b = results.get("matmul_gflops_start"), results.get("matmul_gflops_end")
+    if a is None:
+        return "numpy fp32 matmul not measured"
+    return f"numpy fp32 matmul {a:.0f} GFLOP/s at the start" + ("" if b is None else f", {b:.0f} at the end")
 
 
 def all_tables(results: dict) -> str:
