@@ -41,6 +41,9 @@ _PLAUSIBLE = {"upper_leg_l": 45, "upper_leg_r": 45, "lower_leg_l": 45, "lower_le
               "lower_arm_r": 70}
 
 
+# A single tip (child joint or end site) further than this from its slot's canonical direction, in a standing
+# rest pose, does not give the bone's direction.
+_TIP_LIMIT_DEG = 60.0
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -289,6 +292,7 @@ def canonical_rig(skeleton: Skeleton, mapping: SlotMapping | None = None, motion
         raise MappingError("the mapping was made for another skeleton")
     builder = _Builder(skeleton, mapping)
     plausible = builder.rest_is_plausible()
+    builder.standing = plausible
     world = None
     if not plausible and motion is not None and motion.num_frames:
         step = max(1, motion.num_frames // 400)
@@ -309,6 +313,8 @@ class _Builder:
         self.P = self.slots.positions
         self.follow_slot = self._followers()
         self.facing = self._rest_facing()
+        # Whether the rest pose is a standing pose, once known (canonical_rig sets it before build).
+        self.standing: bool | None = None
 
     def _followers(self) -> np.ndarray:
         sk = self.sk
@@ -345,13 +351,22 @@ class _Builder:
                 d = self.p0[k] - self.p0[j]
                 if np.linalg.norm(d) > 1e-4 * self.size:
                     return d, self.P[a] - self.P[s]
-        # No mapped aim: a single child joint or end site continues the bone.
+        # No mapped aim: a single child joint or end site is the bone's tip. It lies where the slot's first
+        # aim would (a BVH foot's end site where its toe would be: forward and down), or, for a slot with
+        # none (a last finger link), continues the parent's bone.
         tips = [self.sk.rest_offsets[c] for c in self.sk.children[j]]
         tips += [o for p, o in zip(self.sk.end_site_parents, self.sk.end_site_offsets) if p == j]
         tips = [t for t in tips if np.linalg.norm(t) > 1e-4 * self.size]
         ps = self.slots.parents[s]
         if len(tips) == 1 and ps >= 0:
-            return quat.rotate(self.w0[j], tips[0]), self.P[s] - self.P[ps]
+            aims = self.slots.aims[s]
+            canon = self.P[aims[0]] - self.P[s] if aims else self.P[s] - self.P[ps]
+            rest = quat.rotate(self.w0[j], tips[0])
+            # In a standing rest pose a tip far from that direction is not the bone (an end site at the
+            # nose under a head): the slot is a leaf then.
+            if self.standing and _angle_deg(quat.rotate(self.facing, rest), canon) > _TIP_LIMIT_DEG:
+                return None
+            return rest, canon
         return None
 
     def rest_is_plausible(self) -> bool:

@@ -148,12 +148,14 @@ def resample(motion: Motion, fps: float) -> Motion:
     return Motion(motion.skeleton, rot, pos, fps, tr, motion.name)
 
 
-def remove_joints(motion: Motion, names: list[str] | tuple[str, ...]) -> Motion:
+def remove_joints(motion: Motion, names: list[str] | tuple[str, ...], end_sites: bool = False) -> Motion:
     """The clip on a poorer skeleton without ``names`` (the root cannot go).
 
     Kept joints keep their world rotations exactly; a joint whose parent was removed hangs from its nearest
     kept ancestor with the rest offset between them, so its position moves by what the removed joints'
     rotations moved it. This is how a poorer source skeleton (protocol P1) is made from a richer clip.
+    With ``end_sites``, a removed joint whose parent is kept and whose whole subtree goes leaves an end site
+    at its rest offset, as a BVH leaf keeps an ``End Site``: the kept joint's bone still has its tip.
     """
     sk = motion.skeleton
     drop = set(names)
@@ -179,6 +181,12 @@ def remove_joints(motion: Motion, names: list[str] | tuple[str, ...]) -> Motion:
             offsets[i] = quat.rotate(quat.conj(rest_rot[k]), rest_pos[j] - rest_pos[k])
             rest_local[i] = quat.mul(quat.conj(rest_rot[k]), rest_rot[j])
     ends = [(new_index[p], o) for p, o in zip(sk.end_site_parents, sk.end_site_offsets) if p in new_index]
+    if end_sites:
+        any_kept_below = kept.copy()
+        for j in range(sk.num_joints - 1, 0, -1):  # parents come before children: this visits children first
+            any_kept_below[sk.parents[j]] |= any_kept_below[j]
+        ends += [(new_index[int(sk.parents[j])], sk.rest_offsets[j]) for j in range(1, sk.num_joints)
+                 if not kept[j] and kept[sk.parents[j]] and not any_kept_below[j]]
     new_sk = Skeleton(tuple(sk.names[j] for j in keep), parents, offsets, rest_local,
                       [e[0] for e in ends], np.array([e[1] for e in ends]).reshape(-1, 3))
     world, _ = motion.fk()

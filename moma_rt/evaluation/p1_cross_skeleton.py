@@ -80,7 +80,7 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
         for variant, drop in P1_VARIANTS.items():
             removed = p1_removed_joints(rig, drop)
             kept = [j for j in range(full.skeleton.num_joints) if j not in set(removed)]
-            poor = remove_joints(full, [full.skeleton.names[j] for j in removed])
+            poor = remove_joints(full, [full.skeleton.names[j] for j in removed], end_sites=True)
             # The poorer rig keeps the slots its joints had: P1 measures the filling, not the name mapper.
             oracle = SlotMapping(poor.skeleton, slots, rig.mapping.joint_slots[kept].copy(),
                                  ("oracle: the full rig's slot",) * len(kept))

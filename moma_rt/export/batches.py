@@ -34,6 +34,7 @@ class MaskConfig:
     random_slots: int = 10          # M, the paper's best (the most drawn when random_slots_min is smaller)
     random_slots_min: int | None = None  # None: always M
     absent_prob: float = 0.0        # drop whole patterns of a poorer skeleton (fingers, spine links, ...)
+    pattern_probs: dict | None = None  # per pattern of absent_patterns, how often it is dropped then (0.5)
     still_prob: float = 0.0         # hold the clip's fingers and end slots still (rest or one frame)
     context: int = 16               # frames of context on each side for the input's temporal fill
     per_frame_prob: float = 0.5     # draw the M slots per frame instead of per window
@@ -99,6 +100,7 @@ class Sampler:
         self.kind_body = np.array([k == "body" for k in self.slots.kinds])
         self.hips = self.slots.index("hips")
         self.patterns = absent_patterns(self.slots)
+        self.pattern_probs = pattern_probabilities(masks.pattern_probs, self.patterns)
         kinds = self.slots.kinds
         self.leaf = np.array([k in ("finger", "end") for k in kinds])
         # Sampling weight per clip: group weight shared by the group's clips in proportion to length.
@@ -140,9 +142,7 @@ class Sampler:
             tgt = own if (own >= 0 and rng.random() < m.own_target_prob) else int(rng.integers(n_rigs))
             observed = present & self.tables["present"][src]
             if rng.random() < m.absent_prob:
-                for pattern in self.patterns.values():
-                    if rng.random() < 0.5:
-                        observed &= ~pattern[int(rng.integers(len(pattern)))]
+                observed = drop_patterns(observed, self.patterns, self.pattern_probs, rng)
             obs = np.broadcast_to(observed, (span, s)).copy()
             candidates = np.flatnonzero(observed)
             candidates = candidates[candidates != self.hips]
@@ -196,6 +196,30 @@ class Sampler:
                 local = quat.mul(quat.conj(window[frame, p]), window[frame, slot])
             out[:, slot] = quat.mul(out[:, p], local)
         return quat.standardize(out).astype(np.float32)
+
+
+def pattern_probabilities(given: dict | None, patterns: dict) -> dict[str, float]:
+    """Per pattern of :func:`absent_patterns`, how often a window with absent patterns drops it: ``given``
+    (``MaskConfig.pattern_probs``) where it names the pattern, else 0.5 (the rate before stop 23)."""
+    unknown = set(given or {}) - set(patterns)
+    if unknown:
+        raise ValueError(f"masks.pattern_probs: unknown patterns {sorted(unknown)}; the patterns are "
+                         f"{sorted(patterns)}")
+    out = {name: float((given or {}).get(name, 0.5)) for name in patterns}
+    bad = {k: v for k, v in out.items() if not 0.0 <= v <= 1.0}
+    if bad:
+        raise ValueError(f"masks.pattern_probs must lie in [0, 1]: {bad}")
+    return out
+
+
+def drop_patterns(observed: np.ndarray, patterns: dict, probs: dict, rng) -> np.ndarray:
+    """``observed`` with, per pattern and with its probability, one of its alternatives (drawn uniformly)
+    removed: a poorer skeleton. (S,) bool -> (S,) bool"""
+    out = observed.copy()
+    for name, alternatives in patterns.items():
+        if rng.random() < probs[name]:
+            out &= ~alternatives[int(rng.integers(len(alternatives)))]
+    return out
 
 
 def absent_patterns(slots: SlotSet) -> dict[str, list[np.ndarray]]:

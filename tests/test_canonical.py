@@ -1,0 +1,120 @@
+"""Canonical rest frames of slots whose bone ends in an end site instead of a mapped joint (BVH leaves)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from moma_rt import Skeleton, load_character, load_motion, quat
+from moma_rt.baseline import retarget_copy
+from moma_rt.canonical import canonical_rig
+from tests.conftest import real_path
+from tests.mapping_rigs import conventions
+
+
+def _leaves_as_end_sites(sk: Skeleton, names: list[str], extra_end_sites=()) -> Skeleton:
+    """The rig without the leaf joints ``names``, each left as an end site of its parent at its rest offset
+    (as a BVH without toes keeps an End Site under the foot); ``extra_end_sites``: (parent name, offset)."""
+    keep = [j for j, n in enumerate(sk.names) if n not in names]
+    assert all(not any(sk.names[c] not in names for c in sk.children[sk.names.index(n)]) for n in names)
+    new = {j: i for i, j in enumerate(keep)}
+    parents = [-1 if sk.parents[j] < 0 else new[int(sk.parents[j])] for j in keep]
+    ends = [(new[int(sk.parents[sk.names.index(n)])], sk.rest_offsets[sk.names.index(n)]) for n in names
+            if sk.parents[sk.names.index(n)] in new]
+    ends += [(new[sk.names.index(p)], np.asarray(o, float)) for p, o in extra_end_sites]
+    return Skeleton(tuple(sk.names[j] for j in keep), parents, sk.rest_offsets[keep], sk.rest_rotations[keep],
+                    [e[0] for e in ends], np.array([e[1] for e in ends]).reshape(-1, 3))
+
+
+@pytest.fixture(scope="module")
+def mixamo() -> Skeleton:
+    return conventions()["Mixamo mixamorig:"][0]
+
+
+def _rest(rig, name: str) -> np.ndarray:
+    return rig.canonical_rest[rig.skeleton.names.index(name)]
+
+
+def test_a_foot_ending_in_an_end_site_gets_the_frame_it_has_with_its_toe(mixamo):
+    toes = ["mixamorig:LeftToeBase", "mixamorig:LeftToe_End", "mixamorig:RightToeBase", "mixamorig:RightToe_End"]
+    full = canonical_rig(mixamo)
+    poor = _leaves_as_end_sites(mixamo, toes[1::2])  # toe ends only: the toe base keeps its end site
+    poor = _leaves_as_end_sites(poor, toes[0::2])    # then the toes: the foot ends in an end site
+    rig = canonical_rig(poor)
+    assert rig.mapping.slot_joints[rig.slots.index("toe_l")] < 0
+    for foot in ("mixamorig:LeftFoot", "mixamorig:RightFoot"):
+        # The end site lies where the toe was, so the foot's bone is the same bone (it used to be aimed
+        # along the shin: the feet of every BVH without toes pointed 73 degrees down on ReActIdle).
+        assert quat.angle(quat.mul(_rest(rig, foot), quat.conj(_rest(full, foot)))) < 1e-6
+
+
+def test_an_end_site_far_from_the_bone_is_not_taken_for_it(mixamo):
+    """A head whose one end site is at the nose (forward) is a leaf: it keeps its rest relation to the neck,
+    as with no end site at all, instead of being turned 90 degrees to point the nose up."""
+    bare = _leaves_as_end_sites(mixamo, ["mixamorig:HeadTop_End"])
+    no_tip = Skeleton(bare.names, bare.parents, bare.rest_offsets, bare.rest_rotations)
+    nose = Skeleton(bare.names, bare.parents, bare.rest_offsets, bare.rest_rotations,
+                    [bare.names.index("mixamorig:Head")], np.array([[0.0, 0.02, 0.12]]))
+    up = canonical_rig(bare)      # the end site where the head top was: the bone
+    leaf = canonical_rig(no_tip)
+    at_nose = canonical_rig(nose)
+    head = "mixamorig:Head"
+    assert quat.angle(quat.mul(_rest(at_nose, head), quat.conj(_rest(leaf, head)))) < 1e-6
+    assert quat.angle(quat.mul(_rest(up, head), quat.conj(_rest(canonical_rig(mixamo), head)))) < 1e-6
+
+
+def test_reactidle_feet_and_head_keep_their_direction_on_a_mixamo_target():
+    """ReActIdle's BVH ends its feet and head in end sites: the retargeted feet point where the source's
+    do, and the head is not tipped over (it was 87 degrees from the neck's line before stop 23)."""
+    warnings.filterwarnings("ignore", category=UserWarning)
+    src = load_motion(real_path("motions", "reactidle", "acted", "001_acted.bvh")).slice(0, 200)
+    out = retarget_copy(src, load_character(real_path("characters", "mixamo", "Xbot.glb")))
+    sk, (wr, wp) = src.skeleton, src.fk()
+    ends = sk.end_site_positions(wr, wp)
+    tsk, (_, tp) = out.skeleton, out.fk()
+
+    def angle(a, b):
+        cos = (a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
+        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+    for side in ("Left", "Right"):
+        foot = sk.names.index(f"foot.{side[0]}")
+        tip = [k for k, p in enumerate(sk.end_site_parents) if p == foot][0]
+        t_foot, t_toe = tsk.names.index(f"mixamorig:{side}Foot"), tsk.names.index(f"mixamorig:{side}ToeBase")
+        assert angle(ends[:, tip] - wp[:, foot], tp[:, t_toe] - tp[:, t_foot]).max() < 2.0
+    head, top, neck = (tsk.names.index(f"mixamorig:{n}") for n in ("Head", "HeadTop_End", "Neck"))
+    assert angle(tp[:, top] - tp[:, head], tp[:, head] - tp[:, neck]).mean() < 35.0
+
+
+def test_remove_joints_with_end_sites_leaves_the_tips_of_removed_subtrees(mixamo):
+    """P1's poorer rigs: a removed subtree under a kept joint leaves one end site at its rest offset (the
+    toe under the foot, the head top under the head); a removed joint with kept children (spine1) leaves
+    none; the kept joints move exactly as before."""
+    from moma_rt import Motion
+    from moma_rt.motion import remove_joints
+
+    rng = np.random.default_rng(0)
+    rot = quat.normalize(np.tile(quat.identity(), (4, mixamo.num_joints, 1))
+                         + 0.2 * rng.normal(size=(4, mixamo.num_joints, 4)))
+    clip = Motion(mixamo, rot, np.tile([0.0, 1.0, 0.0], (4, 1)), 30.0)
+    gone = ["mixamorig:LeftToeBase", "mixamorig:LeftToe_End", "mixamorig:HeadTop_End", "mixamorig:Spine1"]
+    plain, tipped = remove_joints(clip, gone), remove_joints(clip, gone, end_sites=True)
+    assert plain.skeleton.end_site_parents.size == mixamo.end_site_parents.size
+    parents = [tipped.skeleton.names[p] for p in tipped.skeleton.end_site_parents[mixamo.end_site_parents.size:]]
+    assert sorted(parents) == ["mixamorig:Head", "mixamorig:LeftFoot"]
+    offsets = tipped.skeleton.end_site_offsets[mixamo.end_site_parents.size:]
+    for name, off in zip(parents, offsets):
+        child = "mixamorig:LeftToeBase" if name.endswith("Foot") else "mixamorig:HeadTop_End"
+        np.testing.assert_allclose(off, mixamo.rest_offsets[mixamo.names.index(child)])
+    # Each tip sits where the removed joint was relative to its parent, in every frame (the head itself moves:
+    # spine1's rotation is gone).
+    wr, wp = clip.fk()
+    twr, twp = tipped.fk()
+    tips = tipped.skeleton.end_site_positions(twr, twp)[:, mixamo.end_site_parents.size:]
+    for k, name in enumerate(parents):
+        child = "mixamorig:LeftToeBase" if name.endswith("Foot") else "mixamorig:HeadTop_End"
+        np.testing.assert_allclose(tips[:, k] - twp[:, tipped.skeleton.names.index(name)],
+                                   wp[:, mixamo.names.index(child)] - wp[:, mixamo.names.index(name)], atol=1e-9)
+    np.testing.assert_allclose(tipped.rotations, plain.rotations)
