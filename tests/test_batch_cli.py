@@ -19,7 +19,7 @@ from moma_rt.cli import main as moma_rt_main
 from moma_rt.runtime.batch import plan_jobs
 from moma_rt.runtime.cli import main as retarget_main
 from tests.conftest import real_path
-from tests.runtime_fixtures import run, tiny_model  # noqa: F401  (fixture)
+from tests.runtime_fixtures import run, tiny_checkpoint, tiny_model  # noqa: F401  (fixtures)
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
@@ -249,11 +249,15 @@ def test_map_on_a_clip_and_on_a_missing_file(tmp_path, capsys):
     assert "file not found" in capsys.readouterr().err
 
 
-def test_info_prints_the_models_metadata(tiny_model, tmp_path, capsys, monkeypatch):
+def test_info_prints_the_models_metadata(tiny_model, tiny_checkpoint, tmp_path, capsys, monkeypatch):
+    import torch
     assert moma_rt_main(["info", str(tiny_model)]) == 0
     out = capsys.readouterr().out
     assert "contract 2, slots v1 (62), window 8, 30 fps, attention factorized" in out
-    assert "trained 4 steps" in out and "non-commercial use only" in out
+    # The model is the run's best validation (step 3 or 4 of 4): its own step, as the checkpoint says.
+    step = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)["step"]
+    assert step in (3, 4)
+    assert f"trained {step} steps" in out and "non-commercial use only" in out
     monkeypatch.setenv("MOMA_MODEL", str(tmp_path / "absent.onnx"))
     assert moma_rt_main(["info"]) == 1
     assert "model file not found" in capsys.readouterr().err

@@ -14,12 +14,13 @@ from moma_rt.contract import (INPUT_SOURCE_MASK, KEY_CONTRACT, KEY_FEATURES, KEY
                               KEY_QUAT_ORDER, KEY_SLOTS, KEY_TRAINING, KEY_WINDOW, REQUIRED_KEYS)
 from moma_rt.runtime.session import ModelSession, default_threads
 from moma_rt.slots import default_slots
-from tests.runtime_fixtures import tiny_model  # noqa: F401  (fixture)
+from tests.runtime_fixtures import tiny_checkpoint, tiny_model  # noqa: F401  (fixtures)
 
 onnx = pytest.importorskip("onnx", reason="the onnx package is needed to make broken models")
 
 
-def test_metadata_is_read(tiny_model):
+def test_metadata_is_read(tiny_model, tiny_checkpoint):
+    import torch
     s = ModelSession(tiny_model, threads=1)
     info = s.info
     slots = default_slots()
@@ -28,7 +29,9 @@ def test_metadata_is_read(tiny_model):
     assert info.slots.names == slots.names and np.array_equal(info.slots.parents, slots.parents)
     assert (s.window, s.fps, info.attention) == (8, 30.0, "factorized")  # tests/data/tiny_config.json
     assert info.keep_observed is True
-    assert info.training["steps"] == 4
+    # The exported model is the run's best validation, step 3 or 4 of 4 (which one depends on the data).
+    assert info.training["steps"] == torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)["step"]
+    assert info.training["steps"] in (3, 4)
     assert info.training["data"]["clips_train"] > 0 and info.training["non_commercial"] is True
     assert s.path == Path(tiny_model)
 
