@@ -1,6 +1,6 @@
 """Protocol P1, cross-skeleton with real ground truth: a clip with fingers loses joints (four removal
-patterns), is retargeted back onto its own full rig and compared with itself (copy, nearest-parent fill,
-mean-pose fill, MoMa). Definitions: docs/evaluation.md."""
+patterns; an end site is left where a removed subtree hung), is retargeted back onto its own full rig and
+compared with itself (copy, nearest-parent fill, mean-pose fill, MoMa). Definitions: docs/evaluation.md."""
 
 from __future__ import annotations
 
@@ -118,5 +118,6 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
                              "mse_removed": position_mse(p, truth, rig.height, joints=removed),
                              "jitter": finite_or_none(metrics.jitter(p, truth, fps=full.fps))})
         ctx.say(f"p1: {ref.key}: {full.num_frames} frames, {time.perf_counter() - t0:.1f} s")
-    return {"rows": rows, "skipped": skipped, "variants": {k: v.__doc__ for k, v in P1_VARIANTS.items()}}
+    return {"rows": rows, "skipped": skipped, "variants": {k: v.__doc__ for k, v in P1_VARIANTS.items()},
+            "end_sites": True}
 

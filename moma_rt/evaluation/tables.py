@@ -97,7 +97,8 @@ def p1_table(results: dict) -> str:
     text = (f"### P1, cross-skeleton with real ground truth ({len(clips)} clips)\n\n"
             + table(["Removed", "Method", "MSE", "MSE removed joints", "Jitter", "Joints removed"], rows)
             + "\n\n_The clip loses joints (" + "; ".join(f"{k}: {d}" for k, d in p1["variants"].items())
-            + "), is retargeted back onto its own full rig and compared with itself. MSE (root-aligned, over the rig's height, squared) over "
+            + (") with an end site left under the joint each removed subtree hung from" if p1.get("end_sites") else ")")
+            + ", is retargeted back onto its own full rig and compared with itself. MSE (root-aligned, over the rig's height, squared) over "
               "all joints and over the removed joints only. Clips: " + ", ".join(clips) + "._\n")
     if p1.get("skipped"):
         text += "\nSkipped: " + "; ".join(p1["skipped"]) + "\n"
