@@ -379,3 +379,20 @@ def test_p3_mse_aligns_on_the_hips_not_on_a_ground_root(data):
     on_root = position_mse(copy.fk()[1][:, body], punch.fk()[1][:, body], rig.height)
     assert c.skeleton.names[0] == "Root" and rig.mapping.joint_for("hips") != 0
     assert row["mse"] < 0.25 * on_root and row["mse"] < 1e-3
+
+
+def test_p1_aligns_on_the_hips_not_on_a_ground_root(data):
+    """The UE mannequin's joint 0 is ``root``, a ground control its clip keeps still; retargeted back it
+    follows the hips. Aligned on joint 0, copy's error on the two removed spine links read 0.038 (every
+    joint off by the root's drift); aligned on the hips it is the links' own error."""
+    from moma_rt.evaluation.context import EvalContext
+    from moma_rt.evaluation.selection import resolve_clips
+
+    warnings.simplefilter("ignore", UserWarning)
+    clips = resolve_clips(["fbx/ue_roll_forward_inplace.fbx"], data)
+    res = protocols.run_p1(clips, EvalContext(data=data, threads=1), 60)
+    assert clips[0].load().skeleton.names[0] == "root"
+    rows = {(r["variant"], r["method"]): r for r in res["rows"]}
+    copy = rows[("spine links", "Copy (missing at rest)")]
+    assert 0 < copy["mse_removed"] < 2e-3
+    assert rows[("spine links", "Nearest-parent fill")]["mse_removed"] < 2e-3

@@ -77,6 +77,9 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
         if fingers < 10:
             skipped.append(f"{ref.key}: {fingers} finger slots (P1 needs a clip rich in joints, at least 10)")
             continue
+        hips = rig.mapping.joint_for("hips")
+        hips_first = np.array([hips] + [j for j in range(full.skeleton.num_joints) if j != hips])
+        position_in_order = np.argsort(hips_first)
         for variant, drop in P1_VARIANTS.items():
             removed = p1_removed_joints(rig, drop)
             kept = [j for j in range(full.skeleton.num_joints) if j not in set(removed)]
@@ -108,14 +111,17 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
                 "MoMa (network output)": ctx.retargeter.retarget(poor, character, optimize=False, method="moma",
                                                                  source_mapping=oracle, keep_observed=False).motion,
             }
-            truth = joint_positions(full)
+            # Aligned on the hips (first), not on joint 0: a rig's root can be a ground control (the UE
+            # mannequin's ``root``) that its own clip keeps still while the Retargeter moves it with the hips.
+            truth = joint_positions(full)[:, hips_first]
+            removed_here = [position_in_order[j] for j in removed]
             for method, out in outputs.items():
-                p = joint_positions(out)
+                p = joint_positions(out)[:, hips_first]
                 rows.append({"clip": ref.key, "variant": variant, "method": method,
                              "frames": full.num_frames, "joints_removed": len(removed),
                              "slots_removed": int(rig.present.sum() - poor_rig.present.sum()),
                              "mse": position_mse(p, truth, rig.height),
-                             "mse_removed": position_mse(p, truth, rig.height, joints=removed),
+                             "mse_removed": position_mse(p, truth, rig.height, joints=removed_here),
                              "jitter": finite_or_none(metrics.jitter(p, truth, fps=full.fps))})
         ctx.say(f"p1: {ref.key}: {full.num_frames} frames, {time.perf_counter() - t0:.1f} s")
     return {"rows": rows, "skipped": skipped, "variants": {k: v.__doc__ for k, v in P1_VARIANTS.items()},
