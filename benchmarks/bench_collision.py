@@ -92,8 +92,10 @@ def load(name: str, cache: dict):
     return cache[name]
 
 
-def make_input(target: str, source: str, clip: str, frames: int, cache: dict):
-    """The unoptimised input on ``target`` (the Retargeter's copy rotation) and the source clip."""
+def make_input(target: str, source: str, clip: str, frames: int, cache: dict, given: str | None = None):
+    """The unoptimised input on ``target`` (the Retargeter's copy rotation) and the source clip. ``given``:
+    a saved input (.npz) to use instead, so that the old solver's worker solves the motion this code made
+    (the retargeting itself changed since: stop 23's canonical frames of bones ending in an end site)."""
     if source in MOTIONS:
         src = moma_rt.load_motion(data_dir() / MOTIONS[source])
     else:
@@ -101,6 +103,8 @@ def make_input(target: str, source: str, clip: str, frames: int, cache: dict):
     # A 120 fps source gets the same duration as a 30 fps one.
     n = frames * max(1, int(round(src.fps / 30.0)))
     src = src.slice(0, min(n, src.num_frames))
+    if given is not None:
+        return moma_rt.load_motion(given), src, f"copy {source} {clip}"
     out = rtg_instance(cache).retarget(src, load(target, cache), method="copy", optimize=False).motion
     return out, src, f"copy {source} {clip}"
 
@@ -163,9 +167,9 @@ def skate(motion, character) -> float:
     return foot_skate(motion, height=character.height())
 
 
-def run_case(target, source, clip, frames, methods, cache, options, solver="new"):
+def run_case(target, source, clip, frames, methods, cache, options, solver="new", given=None):
     character = load(target, cache)
-    motion, src, label = make_input(target, source, clip, frames, cache)
+    motion, src, label = make_input(target, source, clip, frames, cache, given)
     model, variable = product_model(character, cache)
     src_height = src.skeleton.height()
     mse_src_in = mse_to_source(motion, character, src, src_height)
@@ -214,12 +218,15 @@ def old_checkout(ref: str) -> Path:
     return root
 
 
-def run_old_case(code: Path, case, frames, methods, options) -> list[dict]:
-    """:func:`run_case` under the old solver's code, in a subprocess."""
+def run_old_case(code: Path, case, frames, methods, options, cache: dict) -> list[dict]:
+    """:func:`run_case` under the old solver's code, in a subprocess, on the input this code made."""
     import subprocess
 
+    given = code / ("input_" + "_".join(case) + f"_{frames}.npz")
+    if not given.is_file():
+        moma_rt.save_motion(make_input(*case, frames, cache)[0], given)
     env = dict(os.environ, MOMA_BENCH_CODE=str(code), PYTHONPATH=str(code), MOMA_DATA=str(data_dir()))
-    job = json.dumps(dict(case=list(case), frames=frames, methods=methods, options=options))
+    job = json.dumps(dict(case=list(case), frames=frames, methods=methods, options=options, given=str(given)))
     done = subprocess.run([sys.executable, __file__, "--worker", job], env=env, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"old solver worker failed: {done.stderr[-2000:]}")
@@ -421,7 +428,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.worker:
         job = json.loads(args.worker)
-        rows = run_case(*job["case"], job["frames"], job["methods"], {}, job["options"], solver="old")
+        rows = run_case(*job["case"], job["frames"], job["methods"], {}, job["options"], solver="old",
+                        given=job.get("given"))
         print(json.dumps(rows))
         return 0
     if not (data_dir() / "characters").is_dir():
@@ -459,7 +467,7 @@ def main(argv=None) -> int:
             new = old = None
             for _ in range(max(1, args.repeats)):
                 new = _fastest(new, run_case(*case, frames, methods, cache, opts))
-                old = _fastest(old, run_old_case(code, case, frames, methods, opts) if code is not None and with_old
+                old = _fastest(old, run_old_case(code, case, frames, methods, opts, cache) if code is not None and with_old
                                else [None] * len(new))
             for n, o in zip(new, old):
                 for r in (n, o):
