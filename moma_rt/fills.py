@@ -187,6 +187,16 @@ def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     return out
 
 
+def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
+    """Slots the runtime serves as the heuristic fill, not the network's correction, when the source has them
+    in no frame: :func:`unsupported_leaves`, and the toes and toe ends. The network's toes were worse than
+    the fill's mean pose on Mixamo rigs, on clips it trained on too (P1's distal links with end sites, 8
+    training clips: 3.4e-5 against 1.9e-5 on the toes; docs/model.md, stop 23). (S,) bool -> (S,) bool"""
+    seen = np.asarray(seen, dtype=bool)
+    toes = np.array([n.startswith("toe") for n in slots.names])
+    return unsupported_leaves(seen, slots) | (toes & ~seen)
+
+
 def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,
                    fallback_local: np.ndarray | None = None) -> np.ndarray:
     """Temporal interpolation where a slot is observed in some frame, then the chain fill for the rest.

@@ -300,3 +300,20 @@ def test_unsupported_leaves_are_groups_the_source_has_nothing_of():
     assert not unsupported_leaves(np.ones(slots.num_slots, dtype=bool), slots).any()
     assert np.array_equal(unsupported_leaves(np.zeros(slots.num_slots, dtype=bool), slots),
                           np.isin(kinds, ["finger", "face", "tail"]))
+
+
+def test_served_as_fill_adds_the_toes_the_source_never_has():
+    """Toes and toe ends absent from the source are served as the fill (the network's were worse on Mixamo
+    rigs); a toe the source has is the source's, and a foot is never on the list."""
+    from moma_rt.fills import served_as_fill, unsupported_leaves
+    from moma_rt.slots import default_slots
+    slots = default_slots()
+    kinds = np.array(slots.kinds)
+    seen = kinds == "body"
+    seen[[slots.index("toe_l"), slots.index("toe_r"), slots.index("toe_end_r")]] = False
+    seen[slots.index("toe_r")] = True
+    out = served_as_fill(seen, slots)
+    toes = {slots.names[s] for s in np.flatnonzero(out & ~unsupported_leaves(seen, slots))}
+    assert toes == {"toe_l", "toe_end_l", "toe_end_r"}
+    assert not out[slots.index("foot_l")] and not out[slots.index("toe_r")]
+    assert not served_as_fill(np.ones(slots.num_slots, dtype=bool), slots).any()

@@ -568,3 +568,28 @@ def test_fingers_the_source_lacks_entirely_get_the_mean_pose_not_the_network():
     network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
     i = slots.index("index2_l")
     assert np.min(quat.angle(quat.mul(quat.conj(network[:, i]), out[:, i]))) > 0.1
+
+
+def test_toes_the_source_lacks_get_the_fill_not_the_network():
+    """A source without the left toes: they are served as the mean local rotation relative to the served
+    foot (the network's toes were worse on Mixamo rigs, ``fills.served_as_fill``); the right toes, observed,
+    keep the source's rotation."""
+    slots = default_slots()
+    t, s = 24, slots.num_slots
+    rng = np.random.default_rng(3)
+    rot = quat.normalize(quat.identity((t, s)) + 0.2 * rng.normal(size=(t, s, 4)))
+    mean_local = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.full(s, 0.3))
+    observed = np.ones(s, dtype=bool)
+    observed[[slots.index("toe_l"), slots.index("toe_end_l")]] = False
+    out = predict_slot_rotations(_TurningModel(16, 0.5, mean_local), rot, observed, np.zeros((s, 4)),
+                                 smooth_frames=0)
+    from moma_rt import features
+    free = features.remove_heading(out, features.heading(rot[:, slots.index("hips")]))
+    for name in ("toe_l", "toe_end_l"):
+        i = slots.index(name)
+        p = int(slots.parents[i])
+        np.testing.assert_allclose(quat.standardize(free[:, i]),
+                                   quat.standardize(quat.mul(free[:, p], np.broadcast_to(mean_local[i], (t, 4)))),
+                                   atol=1e-6)
+    i = slots.index("toe_r")
+    np.testing.assert_allclose(quat.standardize(out[:, i]), quat.standardize(rot[:, i]), atol=1e-5)

@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import features, quat
 from ..features import WindowPlan
-from ..fills import chain_fill, heuristic_fill, unsupported_leaves
+from ..fills import chain_fill, heuristic_fill, served_as_fill
 from .session import ModelSession
 
 FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
@@ -53,8 +53,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         mirror: also run every window mirrored across the sagittal plane (sides swapped) and average the
             un-mirrored prediction with the direct one (None: ``MIRROR``).
         fill_leaves: with ``keep_observed``, finger, face and tail slots of a group the source observes
-            nowhere (``fills.unsupported_leaves``) are served as the heuristic fill relative to their served
-            parents (None: ``FILL_UNSUPPORTED_LEAVES``).
+            nowhere, and toes it never observes (``fills.served_as_fill``), are served as the heuristic fill
+            relative to their served parents (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
@@ -89,7 +89,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     fill_leaves = FILL_UNSUPPORTED_LEAVES if fill_leaves is None else bool(fill_leaves)
     leaves = None
     if fill_leaves and keep_observed and session.info.fills_input:
-        leaves = unsupported_leaves(observed if observed.ndim == 1 else observed.any(axis=0), slots)
+        leaves = served_as_fill(observed if observed.ndim == 1 else observed.any(axis=0), slots)
         leaves = leaves if leaves.any() else None
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length
