@@ -182,9 +182,7 @@ def remove_joints(motion: Motion, names: list[str] | tuple[str, ...], end_sites:
             rest_local[i] = quat.mul(quat.conj(rest_rot[k]), rest_rot[j])
     ends = [(new_index[p], o) for p, o in zip(sk.end_site_parents, sk.end_site_offsets) if p in new_index]
     if end_sites:
-        any_kept_below = kept.copy()
-        for j in range(sk.num_joints - 1, 0, -1):  # parents come before children: this visits children first
-            any_kept_below[sk.parents[j]] |= any_kept_below[j]
+        any_kept_below = (sk.ancestor_matrix & kept).any(axis=1)  # the joint or a descendant is kept
         ends += [(new_index[int(sk.parents[j])], sk.rest_offsets[j]) for j in range(1, sk.num_joints)
                  if not kept[j] and kept[sk.parents[j]] and not any_kept_below[j]]
     new_sk = Skeleton(tuple(sk.names[j] for j in keep), parents, offsets, rest_local,
