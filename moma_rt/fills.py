@@ -189,12 +189,15 @@ def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
 
 def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     """Slots the runtime serves as the heuristic fill, not the network's correction, when the source has them
-    in no frame: :func:`unsupported_leaves`, and the toes and toe ends. The network's toes were worse than
-    the fill's mean pose on Mixamo rigs, on clips it trained on too (P1's distal links with end sites, 8
-    training clips: 3.4e-5 against 1.9e-5 on the toes; docs/model.md, stop 23). (S,) bool -> (S,) bool"""
+    in no frame: :func:`unsupported_leaves`, every finger link, and the toes and toe ends. The network's
+    corrections of these were worse than the fill they start from, on clips it trained on too (docs/model.md,
+    stops 23 and 24): toes on Mixamo rigs (P1 distal links with end sites, 8 training clips: 3.4e-5 against
+    1.9e-5), and finger links under a seen one (P1 distal links, removed joints: MoMa 4.86e-5 -> 4.66e-5
+    on 6 training clips, 8.63e-5 -> 7.79e-5 on the 5 held-out ones). (S,) bool -> (S,) bool"""
     seen = np.asarray(seen, dtype=bool)
-    toes = np.array([n.startswith("toe") for n in slots.names])
-    return unsupported_leaves(seen, slots) | (toes & ~seen)
+    names, kinds = slots.names, np.array(slots.kinds)
+    toes = np.array([n.startswith("toe") for n in names])
+    return unsupported_leaves(seen, slots) | ((toes | (kinds == "finger")) & ~seen)
 
 
 def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,

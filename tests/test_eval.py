@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sys
+import types
 import warnings
 
 import numpy as np
@@ -396,3 +397,18 @@ def test_p1_aligns_on_the_hips_not_on_a_ground_root(data):
     copy = rows[("spine links", "Copy (missing at rest)")]
     assert 0 < copy["mse_removed"] < 2e-3
     assert rows[("spine links", "Nearest-parent fill")]["mse_removed"] < 2e-3
+
+
+def test_p1_bone_ends_add_the_kept_children_of_removed_joints():
+    """Removing a chain's middle (spine1, spine2 of a 5-joint spine with two arms) scores the removed joints
+    and the kept joints hanging from them (neck and both clavicles), nothing else."""
+    from moma_rt.evaluation.p1_cross_skeleton import p1_bone_ends
+    from moma_rt.skeleton import Skeleton
+
+    names = ["hips", "spine", "spine1", "spine2", "neck", "head", "clav_l", "arm_l", "clav_r", "arm_r"]
+    parents = np.array([-1, 0, 1, 2, 3, 4, 3, 6, 3, 8])
+    offsets = np.tile([0.0, 0.1, 0.0], (len(names), 1))
+    rig = types.SimpleNamespace(skeleton=Skeleton(names=tuple(names), parents=parents, rest_offsets=offsets))
+    got = p1_bone_ends(rig, [2, 3])
+    assert [names[j] for j in got] == ["spine1", "spine2", "neck", "clav_l", "clav_r"]
+    assert p1_bone_ends(rig, [5]) == [5]  # a leaf's bone end is itself

@@ -317,3 +317,20 @@ def test_served_as_fill_adds_the_toes_the_source_never_has():
     assert toes == {"toe_l", "toe_end_l", "toe_end_r"}
     assert not out[slots.index("foot_l")] and not out[slots.index("toe_r")]
     assert not served_as_fill(np.ones(slots.num_slots, dtype=bool), slots).any()
+
+
+def test_served_as_fill_adds_the_finger_links_under_a_seen_one():
+    """P1's distal links: a hand whose first finger links the source has, and not links 2 and 3. The missing
+    links are served as the fill (the network's were worse on training clips too); the seen first links,
+    the hand and the other hand's complete fingers are not on the list."""
+    from moma_rt.fills import served_as_fill
+    from moma_rt.slots import default_slots
+    slots = default_slots()
+    names = np.array(slots.names)
+    seen = np.ones(slots.num_slots, dtype=bool)
+    distal_l = np.array([n.endswith("_l") and n[:-2].rstrip("123") in ("thumb", "index", "middle", "ring", "pinky")
+                         and n[-3] in "23" for n in names])
+    seen[distal_l] = False
+    out = served_as_fill(seen, slots)
+    assert set(names[out]) == set(names[distal_l]) and len(names[out]) == 10
+    assert not out[slots.index("index1_l")] and not out[slots.index("hand_l")] and not out[slots.index("index3_r")]

@@ -532,10 +532,11 @@ class _TurningModel:
         return quat.mul(rotations.astype(np.float64), turn).astype(np.float32)
 
 
-def test_fingers_the_source_lacks_entirely_get_the_mean_pose_not_the_network():
+def test_finger_links_the_source_lacks_get_the_mean_pose_not_the_network():
     """A hand whose fingers the source has none of is served the heuristic fill (the mean local rotation
-    relative to the served hand); a hand with one finger observed keeps the network's prediction of the
-    rest; fill_leaves=False serves the network everywhere."""
+    relative to the served hand); since stop 24 so are a hand's missing links when one finger link is
+    observed (the network's were worse on training clips too), and the observed link keeps the source's
+    rotation; fill_leaves=False serves the network everywhere."""
     from moma_rt.fills import unsupported_leaves
     slots = default_slots()
     t, s = 24, slots.num_slots
@@ -560,11 +561,15 @@ def test_fingers_the_source_lacks_entirely_get_the_mean_pose_not_the_network():
         np.testing.assert_allclose(quat.standardize(free[:, i]),
                                    quat.standardize(quat.mul(free[:, p], np.broadcast_to(mean_local[i], (t, 4)))),
                                    atol=1e-6)
-    # The right hand's unobserved fingers are the network's: turned by the stand-in, not the mean pose.
-    i = slots.index("middle2_r")
-    p = int(slots.parents[i])
-    fill = quat.mul(free[:, p], np.broadcast_to(mean_local[i], (t, 4)))
-    assert np.min(quat.angle(quat.mul(quat.conj(fill), free[:, i]))) > 0.1
+    # The right hand's unobserved links are the fill too (nothing observed on their chains: the mean pose).
+    for name in ("middle2_r", "thumb1_r"):
+        i = slots.index(name)
+        p = int(slots.parents[i])
+        np.testing.assert_allclose(quat.standardize(free[:, i]),
+                                   quat.standardize(quat.mul(free[:, p], np.broadcast_to(mean_local[i], (t, 4)))),
+                                   atol=1e-6)
+    i = slots.index("index1_r")
+    np.testing.assert_allclose(quat.standardize(out[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
     network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
     i = slots.index("index2_l")
     assert np.min(quat.angle(quat.mul(quat.conj(network[:, i]), out[:, i]))) > 0.1

@@ -58,6 +58,17 @@ def p1_removed_joints(rig: CanonicalRig, drop_slot) -> list[int]:
     return [int(j) for j in np.flatnonzero(gone)]
 
 
+def p1_bone_ends(rig: CanonicalRig, removed: list[int]) -> list[int]:
+    """The removed joints and the kept joints hanging from one (the ends of the removed bones). A removed
+    joint's own position depends only on its ancestors' rotations; its rotation, which is what a fill
+    estimates, shows at its children (the neck's at the head, spine2's at the neck and clavicles)."""
+    parents = rig.skeleton.parents
+    gone = np.zeros(rig.skeleton.num_joints, dtype=bool)
+    gone[removed] = True
+    ends = ~gone & (parents >= 0) & gone[np.maximum(parents, 0)]
+    return [int(j) for j in np.flatnonzero(gone | ends)]
+
+
 def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> dict:
     """Protocol P1 on each clip with fingers (at least 10 finger slots). See the module docstring."""
     slots = default_slots()
@@ -115,6 +126,7 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
             # mannequin's ``root``) that its own clip keeps still while the Retargeter moves it with the hips.
             truth = joint_positions(full)[:, hips_first]
             removed_here = [position_in_order[j] for j in removed]
+            bones_here = [position_in_order[j] for j in p1_bone_ends(rig, removed)]
             for method, out in outputs.items():
                 p = joint_positions(out)[:, hips_first]
                 rows.append({"clip": ref.key, "variant": variant, "method": method,
@@ -122,6 +134,7 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
                              "slots_removed": int(rig.present.sum() - poor_rig.present.sum()),
                              "mse": position_mse(p, truth, rig.height),
                              "mse_removed": position_mse(p, truth, rig.height, joints=removed_here),
+                             "mse_bones": position_mse(p, truth, rig.height, joints=bones_here),
                              "jitter": finite_or_none(metrics.jitter(p, truth, fps=full.fps))})
         ctx.say(f"p1: {ref.key}: {full.num_frames} frames, {time.perf_counter() - t0:.1f} s")
     return {"rows": rows, "skipped": skipped, "variants": {k: v.__doc__ for k, v in P1_VARIANTS.items()},

@@ -92,14 +92,18 @@ def p1_table(results: dict) -> str:
             if not rs:
                 continue
             rows.append([v, m, _mean([r["mse"] for r in rs]), _mean([r["mse_removed"] for r in rs]),
+                         _mean([r["mse_bones"] for r in rs if "mse_bones" in r]),
                          _mean([r["jitter"] for r in rs]), str(rs[0]["joints_removed"])])
     clips = sorted({r["clip"] for r in p1["rows"]})
     text = (f"### P1, cross-skeleton with real ground truth ({len(clips)} clips)\n\n"
-            + table(["Removed", "Method", "MSE", "MSE removed joints", "Jitter", "Joints removed"], rows)
+            + table(["Removed", "Method", "MSE", "MSE removed joints", "MSE removed bones", "Jitter",
+                     "Joints removed"], rows)
             + "\n\n_The clip loses joints (" + "; ".join(f"{k}: {d}" for k, d in p1["variants"].items())
             + (") with an end site left under the joint each removed subtree hung from" if p1.get("end_sites") else ")")
             + ", is retargeted back onto its own full rig and compared with itself. MSE (root-aligned, over the rig's height, squared) over "
-              "all joints and over the removed joints only. Clips: " + ", ".join(clips) + "._\n")
+              "all joints, over the removed joints only, and over the removed bones (the removed joints and the kept "
+              "joints hanging from one: a removed joint's rotation shows only at its bone's end, the neck's at the "
+              "head). Clips: " + ", ".join(clips) + "._\n")
     if p1.get("skipped"):
         text += "\nSkipped: " + "; ".join(p1["skipped"]) + "\n"
     return text
