@@ -334,3 +334,23 @@ def test_served_as_fill_adds_the_finger_links_under_a_seen_one():
     out = served_as_fill(seen, slots)
     assert set(names[out]) == set(names[distal_l]) and len(names[out]) == 10
     assert not out[slots.index("index1_l")] and not out[slots.index("hand_l")] and not out[slots.index("index3_r")]
+
+
+def test_served_as_fill_adds_spine2_only_above_a_missing_spine1():
+    """P1's spine links (spine1 and spine2 missing): spine2 is served as the fill, spine1 stays the
+    network's; spine1 missing alone (a Bandai skeleton) changes nothing, and a seen spine2 is the source's."""
+    from moma_rt.fills import served_as_fill
+    from moma_rt.slots import default_slots
+    slots = default_slots()
+    body = np.array(slots.kinds) != "tail"
+    i1, i2 = slots.index("spine1"), slots.index("spine2")
+    both = body.copy()
+    both[[i1, i2]] = False
+    out = served_as_fill(both, slots)
+    assert out[i2] and not out[i1]
+    only1 = body.copy()
+    only1[i1] = False
+    assert not served_as_fill(only1, slots)[[i1, i2]].any()
+    only2 = body.copy()
+    only2[i2] = False
+    assert not served_as_fill(only2, slots)[[i1, i2]].any()

@@ -598,3 +598,25 @@ def test_toes_the_source_lacks_get_the_fill_not_the_network():
                                    atol=1e-6)
     i = slots.index("toe_r")
     np.testing.assert_allclose(quat.standardize(out[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
+
+
+def test_spine2_above_a_missing_spine1_is_the_fill_and_spine1_the_network():
+    """A source without spine1 and spine2 (P1's spine links): spine2 is served as the chain fill between the
+    network's spine1 and the observed neck, so it differs from the network's own spine2, while spine1 is
+    the network's either way (fills.served_as_fill)."""
+    slots = default_slots()
+    t, s = 24, slots.num_slots
+    rng = np.random.default_rng(4)
+    rot = quat.normalize(quat.identity((t, s)) + 0.2 * rng.normal(size=(t, s, 4)))
+    mean_local = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.full(s, 0.3))
+    observed = np.ones(s, dtype=bool)
+    observed[[slots.index("spine1"), slots.index("spine2")]] = False
+    model = _TurningModel(16, 0.5, mean_local)
+    served = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0)
+    network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
+    i1, i2 = slots.index("spine1"), slots.index("spine2")
+    np.testing.assert_allclose(quat.standardize(served[:, i1]), quat.standardize(network[:, i1]), atol=1e-6)
+    assert np.min(quat.angle(quat.mul(quat.conj(network[:, i2]), served[:, i2]))) > 0.05
+    for name in ("neck", "spine", "head"):
+        i = slots.index(name)
+        np.testing.assert_allclose(quat.standardize(served[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
