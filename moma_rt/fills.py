@@ -189,13 +189,16 @@ def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
 
 def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     """Slots the runtime serves as the heuristic fill, not the network's correction, when the source has them
-    in no frame: :func:`unsupported_leaves`, every finger link, the toes and toe ends, and ``spine2`` when
-    ``spine1`` is missing too. The network's corrections of these were worse than the fill they start from,
-    on clips it trained on too (docs/model.md, stops 23 and 24):
+    in no frame: :func:`unsupported_leaves`, every finger link, the head, the feet, the toes and toe ends,
+    and ``spine2`` when ``spine1`` is missing too. The network's corrections of these were worse than the
+    fill they start from, on clips it trained on too (docs/model.md, stops 23 and 24):
 
     - toes on Mixamo rigs (P1 distal links with end sites, 8 training clips: 3.4e-5 against 1.9e-5);
     - finger links under a seen one (P1 distal links, removed joints: MoMa 4.86e-5 -> 4.66e-5 on 6 training
       clips, 8.63e-5 -> 7.79e-5 on the 5 held-out ones);
+    - the head and the feet (whole-clip masks of P2 on training clips, squared rotation error of the slot:
+      head 0.157 against the fill's 0.010, feet 0.31-0.39 against 0.11; with them served as the fill the
+      joint-position MSE fell 0.7-1.4%);
     - spine2 above a missing spine1 (P1 spine links, removed bones: 2.09e-4 -> 1.32e-4 on the training
       clips, 2.10e-4 -> 1.46e-4 held out). A missing spine1 alone stays the network's: its correction is
       what makes MoMa better than its input on the distal links.
@@ -203,8 +206,8 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     (S,) bool -> (S,) bool"""
     seen = np.asarray(seen, dtype=bool)
     names, kinds = slots.names, np.array(slots.kinds)
-    toes = np.array([n.startswith("toe") for n in names])
-    out = unsupported_leaves(seen, slots) | ((toes | (kinds == "finger")) & ~seen)
+    ends = np.array([n.startswith("toe") or n in ("head", "foot_l", "foot_r") for n in names])
+    out = unsupported_leaves(seen, slots) | ((ends | (kinds == "finger")) & ~seen)
     if "spine2" in names and "spine1" in names and not seen[slots.index("spine1")]:
         out[slots.index("spine2")] |= not seen[slots.index("spine2")]
     return out

@@ -315,7 +315,9 @@ def test_served_as_fill_adds_the_toes_the_source_never_has():
     out = served_as_fill(seen, slots)
     toes = {slots.names[s] for s in np.flatnonzero(out & ~unsupported_leaves(seen, slots))}
     assert toes == {"toe_l", "toe_end_l", "toe_end_r"}
-    assert not out[slots.index("foot_l")] and not out[slots.index("toe_r")]
+    assert not out[slots.index("foot_l")] and not out[slots.index("toe_r")]  # seen
+    seen[[slots.index("head"), slots.index("foot_r")]] = False
+    assert served_as_fill(seen, slots)[[slots.index("head"), slots.index("foot_r")]].all()
     assert not served_as_fill(np.ones(slots.num_slots, dtype=bool), slots).any()
 
 
