@@ -29,8 +29,8 @@ MIRROR = False
 # Fingers of a hand, the face or the tail that the source lacks entirely get the heuristic fill (the
 # training data's mean pose relative to the served parent), not the network's: with nothing of them in the
 # clip, its prediction was worse than the mean pose on held-out clips (P1 "no fingers", docs/model.md).
-# So do finger links and toes the source never has (fills.served_as_fill): the network's were worse than the
-# fill on training clips too.
+# So do the finger links, head, feet and toes the source never has, and spine2 above a missing spine1
+# (fills.served_as_fill): the network's were worse than the fill on training clips too.
 FILL_UNSUPPORTED_LEAVES = True
 
 
@@ -55,8 +55,9 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         mirror: also run every window mirrored across the sagittal plane (sides swapped) and average the
             un-mirrored prediction with the direct one (None: ``MIRROR``).
         fill_leaves: with ``keep_observed``, finger, face and tail slots of a group the source observes
-            nowhere, and finger links and toes it never observes (``fills.served_as_fill``), are served as the
-            heuristic fill relative to their served parents (None: ``FILL_UNSUPPORTED_LEAVES``).
+            nowhere, and the other slots of ``fills.served_as_fill`` it never observes (finger links, head,
+            feet, toes, spine2 above a missing spine1), are served as the heuristic fill around their served
+            neighbours (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
