@@ -447,7 +447,8 @@ def test_per_frame_gaps_are_served_interpolated_and_absent_slots_by_the_network(
     src = canonical_rig(motion.skeleton, motion=motion)
     rot = src.slot_rotations(motion)
     slots = default_slots()
-    hand, foot = slots.index("hand_l"), slots.index("foot_r")
+    # lower_arm_r: a slot the network serves when absent (feet, since stop 24, are served as the fill).
+    hand, foot = slots.index("hand_l"), slots.index("lower_arm_r")
     observed = np.broadcast_to(src.present, rot.shape[:2]).copy()
     observed[::3, hand] = False  # per-frame gaps
     observed[:, foot] = False  # absent from the whole clip
