@@ -187,6 +187,11 @@ def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     return out
 
 
+# Body slots served as the fill when the source never has them (besides fingers, toes and spine2 above a
+# missing spine1): see served_as_fill.
+FILL_WHEN_ABSENT = ("head", "foot_l", "foot_r")
+
+
 def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     """Slots the runtime serves as the heuristic fill, not the network's correction, when the source has them
     in no frame: :func:`unsupported_leaves`, every finger link, the head, the feet, the toes and toe ends,
@@ -205,11 +210,12 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
 
     (S,) bool -> (S,) bool"""
     seen = np.asarray(seen, dtype=bool)
-    names, kinds = slots.names, np.array(slots.kinds)
-    ends = np.array([n.startswith("toe") or n in ("head", "foot_l", "foot_r") for n in names])
-    out = unsupported_leaves(seen, slots) | ((ends | (kinds == "finger")) & ~seen)
-    if "spine2" in names and "spine1" in names and not seen[slots.index("spine1")]:
-        out[slots.index("spine2")] |= not seen[slots.index("spine2")]
+    listed = np.array([k == "finger" or n.startswith("toe") or n in FILL_WHEN_ABSENT
+                       for n, k in zip(slots.names, slots.kinds)])
+    out = unsupported_leaves(seen, slots) | (listed & ~seen)
+    if {"spine1", "spine2"} <= set(slots.names):
+        spine1, spine2 = slots.index("spine1"), slots.index("spine2")
+        out[spine2] |= not (seen[spine1] or seen[spine2])
     return out
 
 
