@@ -176,14 +176,14 @@ LEAF_KINDS = ("finger", "face", "tail")
 
 def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     """Finger, face and tail slots of a group (one hand's fingers, the jaw and eyes, the tail) of which the
-    source observes no slot at all: there is nothing in the clip to predict them from. (S,) bool -> (S,) bool"""
+    source observes no slot at all: there is nothing in the clip to predict them from. (..., S) bool -> (..., S) bool"""
     seen = np.asarray(seen, dtype=bool)
     groups, kinds = np.array(slots.groups), np.array(slots.kinds)
-    out = np.zeros(slots.num_slots, dtype=bool)
+    out = np.zeros(seen.shape, dtype=bool)
     for group, kind in set(zip(slots.groups, slots.kinds)):
         members = (groups == group) & (kinds == kind)
-        if kind in LEAF_KINDS and not seen[members].any():
-            out |= members
+        if kind in LEAF_KINDS:
+            out |= members & ~seen[..., members].any(axis=-1, keepdims=True)
     return out
 
 
@@ -208,14 +208,14 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
       clips, 2.10e-4 -> 1.46e-4 held out). A missing spine1 alone stays the network's: its correction is
       what makes MoMa better than its input on the distal links.
 
-    (S,) bool -> (S,) bool"""
+    (..., S) bool -> (..., S) bool"""
     seen = np.asarray(seen, dtype=bool)
     listed = np.array([k == "finger" or n.startswith("toe") or n in FILL_WHEN_ABSENT
                        for n, k in zip(slots.names, slots.kinds)])
     out = unsupported_leaves(seen, slots) | (listed & ~seen)
     if {"spine1", "spine2"} <= set(slots.names):
         spine1, spine2 = slots.index("spine1"), slots.index("spine2")
-        out[spine2] |= not (seen[spine1] or seen[spine2])
+        out[..., spine2] |= ~(seen[..., spine1] | seen[..., spine2])
     return out
 
 

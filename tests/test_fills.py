@@ -356,3 +356,17 @@ def test_served_as_fill_adds_spine2_only_above_a_missing_spine1():
     only2 = body.copy()
     only2[i2] = False
     assert not served_as_fill(only2, slots)[[i1, i2]].any()
+
+
+def test_served_as_fill_on_a_batch_is_row_by_row():
+    """Training scores a batch of windows at once ((B, 1, S) masks): the same slots as one call per row."""
+    from moma_rt.fills import served_as_fill
+    rng = np.random.default_rng(2)
+    seen = rng.random((6, 1, S)) > 0.4
+    seen[0] = True
+    seen[1, 0, [idx("spine1"), idx("spine2")]] = False
+    batch = served_as_fill(seen, SLOTS)
+    assert batch.shape == seen.shape
+    for row in range(6):
+        np.testing.assert_array_equal(batch[row, 0], served_as_fill(seen[row, 0], SLOTS))
+    assert not batch[0].any() and batch[1, 0, idx("spine2")]

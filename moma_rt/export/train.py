@@ -25,7 +25,7 @@ import torch
 
 from ..paths import data_dir
 from ..slots import default_slots
-from ..fills import mean_local_rotations
+from ..fills import mean_local_rotations, served_as_fill
 from .batches import Batch, MaskConfig, Sampler
 from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
 from .model import MaskedPoseAutoencoder, ModelConfig
@@ -62,6 +62,9 @@ class TrainConfig:
     # raw network output everywhere (the first v2 model's loss). "served_gaps": also the input on per-frame
     # gaps of slots the window has in other frames, which the runtime serves as their temporal
     # interpolation (``gaps="interpolate"``), so the loss only scores slots absent from the whole window.
+    # "served_fill": also the input (the heuristic fill) on the slots the runtime serves as the fill when
+    # the source lacks them (``fills.served_as_fill``: finger links, head, feet, toes, ...), so the loss
+    # scores exactly what the runtime serves and no capacity goes to slots whose output is thrown away.
     loss_on: str = "served"
     # A checkpoint whose weights start this run (same model configuration): a fine-tune. The optimizer,
     # step count and schedule start afresh; resuming a run folder still takes its own checkpoint first.
@@ -106,18 +109,26 @@ def fk_positions(rotations: torch.Tensor, bones: torch.Tensor, bone_slot: torch.
     return torch.einsum("bij,bwjc->bwic", path, vec)
 
 
-LOSS_ON = ("served", "served_gaps", "output")
+LOSS_ON = ("served", "served_gaps", "served_fill", "output")
 
 
-def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = False) -> torch.Tensor:
+def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = False,
+           fill: bool = False) -> torch.Tensor:
     """The runtime's output: the input rotation on observed slots, the network's elsewhere. (B, W, S, 4)
 
     ``gaps``: a slot observed in some frame of the window is served as its input (the heuristic fill's
     temporal interpolation) in every frame, as the runtime's default ``gaps="interpolate"`` serves it.
+    ``fill``: the slots :func:`moma_rt.fills.served_as_fill` names for what the window observes are served
+    as their input too (the heuristic fill), as the runtime serves them.
     """
     given = batch["source_mask"] > 0
-    if gaps:
-        given = given | given.any(dim=1, keepdim=True)
+    if gaps or fill:
+        seen = given.any(dim=1, keepdim=True)  # (B, 1, S)
+        if gaps:
+            given = given | seen
+        if fill:
+            as_fill = served_as_fill(seen.numpy(), default_slots())
+            given = given | torch.from_numpy(as_fill)
     return torch.where(given.unsqueeze(-1), batch["rotations"], pred)
 
 
@@ -125,7 +136,7 @@ def served_output(pred: torch.Tensor, batch: dict[str, torch.Tensor], loss_on: s
     """What the loss scores under ``loss_on`` (see ``TrainConfig.loss_on``)."""
     if loss_on == "output":
         return pred
-    return served(pred, batch, gaps=loss_on == "served_gaps")
+    return served(pred, batch, gaps=loss_on in ("served_gaps", "served_fill"), fill=loss_on == "served_fill")
 
 
 def losses(pred: torch.Tensor, batch: dict[str, torch.Tensor], rotation_weight: float) -> dict[str, torch.Tensor]:
