@@ -190,6 +190,21 @@ def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
 # Body slots served as the fill when the source never has them (besides fingers, toes and spine2 above a
 # missing spine1): see served_as_fill.
 FILL_WHEN_ABSENT = ("head", "foot_l", "foot_r")
+# Slots served at rest relative to their served parent (the identity local rotation, as a copy retarget
+# does) when the source never has them: see served_at_rest.
+REST_WHEN_ABSENT = ("neck",)
+
+
+def served_at_rest(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
+    """Slots the runtime serves at rest relative to their served parent, not as the network's correction nor
+    as the chain fill, when the source has them in no frame: the neck (``REST_WHEN_ABSENT``). For a source
+    without a neck, the network's neck and its input (the between fill) were both worse than leaving it at
+    rest, on training clips too (P1 "neck" on 38 training clips with fingers, removed bones: 1.47x and 1.45x
+    copy's error, geometric mean; docs/model.md, stop 25), and whole-clip Table 4 on training clips did not
+    move (within 0.5%). (..., S) bool -> (..., S) bool"""
+    seen = np.asarray(seen, dtype=bool)
+    listed = np.array([n in REST_WHEN_ABSENT for n in slots.names])
+    return listed & ~seen
 
 
 def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
@@ -216,7 +231,7 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     if {"spine1", "spine2"} <= set(slots.names):
         spine1, spine2 = slots.index("spine1"), slots.index("spine2")
         out[..., spine2] |= ~(seen[..., spine1] | seen[..., spine2])
-    return out
+    return out & ~served_at_rest(seen, slots)
 
 
 def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,

@@ -370,3 +370,19 @@ def test_served_as_fill_on_a_batch_is_row_by_row():
     for row in range(6):
         np.testing.assert_array_equal(batch[row, 0], served_as_fill(seen[row, 0], SLOTS))
     assert not batch[0].any() and batch[1, 0, idx("spine2")]
+
+
+def test_a_missing_neck_is_served_at_rest_and_never_as_the_fill():
+    """fills.served_at_rest: the neck, only when the source has it in no frame; served_as_fill then leaves
+    it out, so the two rules never both claim a slot."""
+    from moma_rt.fills import served_as_fill, served_at_rest
+    body = np.array(SLOTS.kinds) != "tail"
+    assert not served_at_rest(body, SLOTS).any()
+    no_neck = body.copy()
+    no_neck[idx("neck")] = False
+    rest = served_at_rest(no_neck, SLOTS)
+    assert list(np.flatnonzero(rest)) == [idx("neck")]
+    everything_missing = np.zeros(S, dtype=bool)
+    assert served_at_rest(everything_missing, SLOTS)[idx("neck")]
+    assert not (served_as_fill(everything_missing, SLOTS) & served_at_rest(everything_missing, SLOTS)).any()
+    assert served_at_rest(np.stack([body, no_neck]), SLOTS)[:, idx("neck")].tolist() == [False, True]

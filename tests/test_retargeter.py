@@ -621,3 +621,23 @@ def test_spine2_above_a_missing_spine1_is_the_fill_and_spine1_the_network():
     for name in ("neck", "spine", "head"):
         i = slots.index(name)
         np.testing.assert_allclose(quat.standardize(served[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
+
+
+def test_a_neck_the_source_never_has_is_served_at_rest_under_its_served_parent():
+    """A source without a neck (P1's neck pattern): the neck is served at rest under the served spine2 (the
+    same canonical rotation, as a copy retarget leaves it), not the network's correction, and the observed
+    head keeps its own rotation (fills.served_at_rest)."""
+    slots = default_slots()
+    t, s = 24, slots.num_slots
+    rng = np.random.default_rng(5)
+    rot = quat.normalize(quat.identity((t, s)) + 0.2 * rng.normal(size=(t, s, 4)))
+    mean_local = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.full(s, 0.3))
+    observed = np.ones(s, dtype=bool)
+    neck, spine2, head = slots.index("neck"), slots.index("spine2"), slots.index("head")
+    observed[neck] = False
+    model = _TurningModel(16, 0.5, mean_local)
+    served = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0)
+    network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
+    np.testing.assert_allclose(quat.standardize(served[:, neck]), quat.standardize(served[:, spine2]), atol=1e-6)
+    np.testing.assert_allclose(quat.standardize(served[:, head]), quat.standardize(rot[:, head]), atol=1e-5)
+    assert np.min(quat.angle(quat.mul(quat.conj(network[:, neck]), served[:, neck]))) > 0.05

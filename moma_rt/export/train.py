@@ -25,7 +25,7 @@ import torch
 
 from ..paths import data_dir
 from ..slots import default_slots
-from ..fills import mean_local_rotations, served_as_fill
+from ..fills import mean_local_rotations, served_as_fill, served_at_rest
 from .batches import Batch, MaskConfig, Sampler
 from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
 from .model import MaskedPoseAutoencoder, ModelConfig
@@ -119,7 +119,8 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
     ``gaps``: a slot observed in some frame of the window is served as its input (the heuristic fill's
     temporal interpolation) in every frame, as the runtime's default ``gaps="interpolate"`` serves it.
     ``fill``: the slots :func:`moma_rt.fills.served_as_fill` names for what the window observes are served
-    as their input too (the heuristic fill), as the runtime serves them.
+    as their input too (the heuristic fill), and those of :func:`moma_rt.fills.served_at_rest` at rest
+    under their served parent, as the runtime serves them.
     """
     given = batch["source_mask"] > 0
     if gaps or fill:
@@ -127,8 +128,12 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
         if gaps:
             given = given | seen
         if fill:
-            as_fill = served_as_fill(seen.numpy(), default_slots())
-            given = given | torch.from_numpy(as_fill)
+            slots = default_slots()
+            given = given | torch.from_numpy(served_as_fill(seen.numpy(), slots))
+            out = torch.where(given.unsqueeze(-1), batch["rotations"], pred)
+            # A neck the window never has is served at rest under its served parent (fills.served_at_rest).
+            rest = torch.from_numpy(served_at_rest(seen.numpy(), slots)).unsqueeze(-1)
+            return torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
     return torch.where(given.unsqueeze(-1), batch["rotations"], pred)
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import features, quat
 from ..features import WindowPlan
-from ..fills import chain_fill, heuristic_fill, served_as_fill
+from ..fills import chain_fill, heuristic_fill, served_as_fill, served_at_rest
 from .session import ModelSession
 
 FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
@@ -30,7 +30,8 @@ MIRROR = False
 # training data's mean pose relative to the served parent), not the network's: with nothing of them in the
 # clip, its prediction was worse than the mean pose on held-out clips (P1 "no fingers", docs/model.md).
 # So do the finger links, head, feet and toes the source never has, and spine2 above a missing spine1
-# (fills.served_as_fill): the network's were worse than the fill on training clips too.
+# (fills.served_as_fill): the network's were worse than the fill on training clips too. A neck the source
+# never has is served at rest under its served parent (fills.served_at_rest), as a copy retarget does.
 FILL_UNSUPPORTED_LEAVES = True
 
 
@@ -57,7 +58,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         fill_leaves: with ``keep_observed``, finger, face and tail slots of a group the source observes
             nowhere, and the other slots of ``fills.served_as_fill`` it never observes (finger links, head,
             feet, toes, spine2 above a missing spine1), are served as the heuristic fill around their served
-            neighbours (None: ``FILL_UNSUPPORTED_LEAVES``).
+            neighbours, and a neck it never observes at rest under its served parent
+            (``fills.served_at_rest``) (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
@@ -91,8 +93,11 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         served_as_input = observed | observed.any(axis=0)[None]
     fill_leaves = FILL_UNSUPPORTED_LEAVES if fill_leaves is None else bool(fill_leaves)
     leaves = None
+    rest = np.zeros(0, dtype=np.int64)
     if fill_leaves and keep_observed and session.info.fills_input:
-        leaves = served_as_fill(observed if observed.ndim == 1 else observed.any(axis=0), slots)
+        seen_anywhere = observed if observed.ndim == 1 else observed.any(axis=0)
+        rest = np.flatnonzero(served_at_rest(seen_anywhere, slots))  # parents come first in the slot order
+        leaves = served_as_fill(seen_anywhere, slots)
         leaves = leaves if leaves.any() else None
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length
@@ -162,6 +167,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             if served_as_input is not observed:
                 gap = served_as_input[sl] & ~observed[sl]
                 pred[gap] = clip_fill[sl][gap]
+            for r in rest:
+                pred[:, r] = pred[:, slots.parents[r]]
             if leaves is not None:
                 pred = quat.normalize(chain_fill(pred, ~leaves, slots, mean_local))
         acc[sl] = features.add_heading(pred, yaw[sl])
