@@ -275,9 +275,8 @@ def test_served_fill_loss_ignores_the_slots_the_runtime_serves_as_the_fill():
     assert score(neck, "served_fill") == pytest.approx(exact, abs=1e-6)
     assert score(clavicle, "served_fill") > exact + 1e-3
     assert score(5, "served_fill", slice(1, 3)) == pytest.approx(exact, abs=1e-6)
-    p = q.clone()
-    served_neck = served_output(p, batch, "served_fill")[:, :, neck]
-    torch.testing.assert_close(served_neck, served_output(p, batch, "served_fill")[:, :, slots.index("spine2")])
+    out = served_output(q.clone(), batch, "served_fill")
+    torch.testing.assert_close(out[:, :, neck], out[:, :, slots.index("spine2")])
 
 
 def test_a_fine_tune_starts_from_the_given_weights(tiny_run, data, tmp_path):

@@ -64,7 +64,8 @@ class TrainConfig:
     # interpolation (``gaps="interpolate"``), so the loss only scores slots absent from the whole window.
     # "served_fill": also the input (the heuristic fill) on the slots the runtime serves as the fill when
     # the source lacks them (``fills.served_as_fill``: finger links, head, feet, toes, ...), so the loss
-    # scores exactly what the runtime serves and no capacity goes to slots whose output is thrown away.
+    # scores exactly what the runtime serves and no capacity goes to slots whose output is thrown away; a
+    # neck the window never has is served at rest under its parent (``fills.served_at_rest``).
     loss_on: str = "served"
     # A checkpoint whose weights start this run (same model configuration): a fine-tune. The optimizer,
     # step count and schedule start afresh; resuming a run folder still takes its own checkpoint first.
@@ -123,18 +124,18 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
     under their served parent, as the runtime serves them.
     """
     given = batch["source_mask"] > 0
-    if gaps or fill:
-        seen = given.any(dim=1, keepdim=True)  # (B, 1, S)
-        if gaps:
-            given = given | seen
-        if fill:
-            slots = default_slots()
-            given = given | torch.from_numpy(served_as_fill(seen.numpy(), slots))
-            out = torch.where(given.unsqueeze(-1), batch["rotations"], pred)
-            # A neck the window never has is served at rest under its served parent (fills.served_at_rest).
-            rest = torch.from_numpy(served_at_rest(seen.numpy(), slots)).unsqueeze(-1)
-            return torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
-    return torch.where(given.unsqueeze(-1), batch["rotations"], pred)
+    seen = given.any(dim=1, keepdim=True)  # (B, 1, S)
+    if gaps:
+        given = given | seen
+    if fill:
+        slots = default_slots()
+        given = given | torch.from_numpy(served_as_fill(seen.numpy(), slots))
+    out = torch.where(given.unsqueeze(-1), batch["rotations"], pred)
+    if fill:
+        # A neck the window never has is served at rest under its served parent (fills.served_at_rest).
+        rest = torch.from_numpy(served_at_rest(seen.numpy(), slots)).unsqueeze(-1)
+        out = torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
+    return out
 
 
 def served_output(pred: torch.Tensor, batch: dict[str, torch.Tensor], loss_on: str) -> torch.Tensor:
