@@ -187,30 +187,38 @@ def unsupported_leaves(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     return out
 
 
-# Body slots served as the fill when the source never has them (besides fingers, toes and spine2 above a
-# missing spine1): see served_as_fill.
+# Body slots served as the fill when the source never has them (besides fingers, toes, and spine1 and
+# spine2 when both are missing): see served_as_fill.
 FILL_WHEN_ABSENT = ("head", "foot_l", "foot_r")
 # Slots served at rest relative to their served parent (the identity local rotation, as a copy retarget
-# does) when the source never has them: see served_at_rest.
+# does) when the source never has them but has their parent and children: see served_at_rest.
 REST_WHEN_ABSENT = ("neck",)
 
 
 def served_at_rest(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     """Slots the runtime serves at rest relative to their served parent, not as the network's correction nor
-    as the chain fill, when the source has them in no frame: the neck (``REST_WHEN_ABSENT``). For a source
-    without a neck, the network's neck and its input (the between fill) were both worse than leaving it at
-    rest, on training clips too (P1 "neck" on 38 training clips with fingers, removed bones: 1.47x and 1.45x
-    copy's error, geometric mean; docs/model.md, stop 25), and whole-clip Table 4 on training clips did not
-    move (within 0.5%). (..., S) bool -> (..., S) bool"""
+    as the chain fill: the neck (``REST_WHEN_ABSENT``) when the source has it in no frame but has its parent
+    (spine2) and its children (the head), a link missing between two observed bones, as in a rig without a
+    neck. There the network's neck and its input (the between fill) were both worse than leaving it at rest,
+    on training clips too (P1 "neck" on 38 training clips with fingers, removed bones: 1.47x and 1.45x
+    copy's error, geometric mean; docs/model.md, stop 25). Where the head or spine2 is missing as well, the
+    evidence says nothing, and the neck stays the network's (stop 26). (..., S) bool -> (..., S) bool"""
     seen = np.asarray(seen, dtype=bool)
-    listed = np.array([n in REST_WHEN_ABSENT for n in slots.names])
-    return listed & ~seen
+    out = np.zeros(seen.shape, dtype=bool)
+    for name in REST_WHEN_ABSENT:
+        if name not in slots.names:
+            continue
+        i = slots.index(name)
+        parent, children = slots.parents[i], np.flatnonzero(slots.parents == i)
+        around = np.ones(seen.shape[:-1], dtype=bool) if parent < 0 else seen[..., parent]
+        out[..., i] = ~seen[..., i] & around & seen[..., children].all(axis=-1)
+    return out
 
 
 def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     """Slots the runtime serves as the heuristic fill, not the network's correction, when the source has them
     in no frame: :func:`unsupported_leaves`, every finger link, the head, the feet, the toes and toe ends,
-    and ``spine2`` when ``spine1`` is missing too. The network's corrections of these were worse than the
+    and ``spine1`` and ``spine2`` when both are missing. The network's corrections of these were worse than the
     fill they start from, on clips it trained on too (docs/model.md, stops 23 and 24):
 
     - toes on Mixamo rigs (P1 distal links with end sites, 8 training clips: 3.4e-5 against 1.9e-5);
@@ -220,8 +228,10 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
       head 0.157 against the fill's 0.010, feet 0.31-0.39 against 0.11; with them served as the fill the
       joint-position MSE fell 0.7-1.4%);
     - spine2 above a missing spine1 (P1 spine links, removed bones: 2.09e-4 -> 1.32e-4 on the training
-      clips, 2.10e-4 -> 1.46e-4 held out). A missing spine1 alone stays the network's: its correction is
-      what makes MoMa better than its input on the distal links.
+      clips, 2.10e-4 -> 1.46e-4 held out), and that spine1 too (stop 26: 5.11e-4 -> 2.02e-4 on the 12
+      Mixamo and FBX training clips with fingers, where the network's spine1 was 1.86x its input, geometric
+      mean; whole-clip Table 4 on 57 training clips within 0.2%). A missing spine1 alone stays the
+      network's: its correction is what makes MoMa better than its input on the distal links.
 
     (..., S) bool -> (..., S) bool"""
     seen = np.asarray(seen, dtype=bool)
@@ -230,7 +240,9 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     out = unsupported_leaves(seen, slots) | (listed & ~seen)
     if {"spine1", "spine2"} <= set(slots.names):
         spine1, spine2 = slots.index("spine1"), slots.index("spine2")
-        out[..., spine2] |= ~(seen[..., spine1] | seen[..., spine2])
+        both = ~(seen[..., spine1] | seen[..., spine2])
+        out[..., spine1] |= both
+        out[..., spine2] |= both
     return out & ~served_at_rest(seen, slots)
 
 

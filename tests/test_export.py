@@ -242,18 +242,18 @@ def test_served_gaps_loss_scores_only_slots_absent_from_the_whole_window():
 
 
 def test_served_fill_loss_ignores_the_slots_the_runtime_serves_as_the_fill():
-    """loss_on="served_fill": a head the window never observes is served as its input (the heuristic fill),
-    and an absent neck at rest under spine2, as the runtime serves them (fills.served_as_fill,
-    served_at_rest), so the network's output there cannot change the loss; an absent clavicle is still the
-    network's, and per-frame gaps are served as under "served_gaps"."""
+    """loss_on="served_fill": a foot the window never observes is served as its input (the heuristic fill),
+    and an absent neck between an observed spine2 and head at rest under spine2, as the runtime serves them
+    (fills.served_as_fill, served_at_rest), so the network's output there cannot change the loss; an absent
+    clavicle is still the network's, and per-frame gaps are served as under "served_gaps"."""
     from moma_rt.export.train import losses, served_output
     from moma_rt.slots import default_slots
     slots = default_slots()
-    head, neck, clavicle = slots.index("head"), slots.index("neck"), slots.index("clavicle_l")
+    foot, neck, clavicle = slots.index("foot_l"), slots.index("neck"), slots.index("clavicle_l")
     q, _, _ = _inputs(b=2, w=6, s=62, seed=6)
     b, w, s = q.shape[:3]
     mask = torch.ones(b, w, s)
-    mask[:, :, head] = 0.0
+    mask[:, :, foot] = 0.0
     mask[:, :, neck] = 0.0
     mask[:, :, clavicle] = 0.0
     mask[:, 1:3, 5] = 0.0
@@ -270,8 +270,8 @@ def test_served_fill_loss_ignores_the_slots_the_runtime_serves_as_the_fill():
         return float(losses(served_output(p, batch, loss_on), batch, 0.5)["total"])
 
     exact = score(0, "served_fill", slice(0, 0))  # the rest neck is not the truth: a fixed part of the loss
-    assert score(head, "served_fill") == pytest.approx(exact, abs=1e-6)
-    assert score(head, "served_gaps") > 1e-3  # the old loss did score the network's head
+    assert score(foot, "served_fill") == pytest.approx(exact, abs=1e-6)
+    assert score(foot, "served_gaps") > 1e-3  # the old loss did score the network's foot
     assert score(neck, "served_fill") == pytest.approx(exact, abs=1e-6)
     assert score(clavicle, "served_fill") > exact + 1e-3
     assert score(5, "served_fill", slice(1, 3)) == pytest.approx(exact, abs=1e-6)

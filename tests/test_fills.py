@@ -338,9 +338,9 @@ def test_served_as_fill_adds_the_finger_links_under_a_seen_one():
     assert not out[slots.index("index1_l")] and not out[slots.index("hand_l")] and not out[slots.index("index3_r")]
 
 
-def test_served_as_fill_adds_spine2_only_above_a_missing_spine1():
-    """P1's spine links (spine1 and spine2 missing): spine2 is served as the fill, spine1 stays the
-    network's; spine1 missing alone (a Bandai skeleton) changes nothing, and a seen spine2 is the source's."""
+def test_served_as_fill_adds_spine1_and_spine2_only_when_both_are_missing():
+    """P1's spine links (spine1 and spine2 missing): both are served as the fill; spine1 missing alone (a
+    Bandai skeleton) changes nothing, and a seen spine2 is the source's."""
     from moma_rt.fills import served_as_fill
     from moma_rt.slots import default_slots
     slots = default_slots()
@@ -349,7 +349,8 @@ def test_served_as_fill_adds_spine2_only_above_a_missing_spine1():
     both = body.copy()
     both[[i1, i2]] = False
     out = served_as_fill(both, slots)
-    assert out[i2] and not out[i1]
+    assert out[i2] and out[i1]
+    assert list(np.flatnonzero(out & body)) == [i1, i2]
     only1 = body.copy()
     only1[i1] = False
     assert not served_as_fill(only1, slots)[[i1, i2]].any()
@@ -369,12 +370,13 @@ def test_served_as_fill_on_a_batch_is_row_by_row():
     assert batch.shape == seen.shape
     for row in range(6):
         np.testing.assert_array_equal(batch[row, 0], served_as_fill(seen[row, 0], SLOTS))
-    assert not batch[0].any() and batch[1, 0, idx("spine2")]
+    assert not batch[0].any() and batch[1, 0, [idx("spine1"), idx("spine2")]].all()
 
 
-def test_a_missing_neck_is_served_at_rest_and_never_as_the_fill():
-    """fills.served_at_rest: the neck, only when the source has it in no frame; served_as_fill then leaves
-    it out, so the two rules never both claim a slot."""
+def test_a_missing_neck_is_served_at_rest_only_between_an_observed_spine2_and_head():
+    """fills.served_at_rest: the neck, only when the source has it in no frame but has spine2 and the head
+    (a rig without a neck); with either of them missing too it stays the network's. served_as_fill never
+    claims it, so the two rules never both claim a slot."""
     from moma_rt.fills import served_as_fill, served_at_rest
     body = np.array(SLOTS.kinds) != "tail"
     assert not served_at_rest(body, SLOTS).any()
@@ -382,7 +384,11 @@ def test_a_missing_neck_is_served_at_rest_and_never_as_the_fill():
     no_neck[idx("neck")] = False
     rest = served_at_rest(no_neck, SLOTS)
     assert list(np.flatnonzero(rest)) == [idx("neck")]
-    everything_missing = np.zeros(S, dtype=bool)
-    assert served_at_rest(everything_missing, SLOTS)[idx("neck")]
-    assert not (served_as_fill(everything_missing, SLOTS) & served_at_rest(everything_missing, SLOTS)).any()
+    assert not (served_as_fill(no_neck, SLOTS) & rest).any()
+    for also in ("head", "spine2"):
+        fewer = no_neck.copy()
+        fewer[idx(also)] = False
+        assert not served_at_rest(fewer, SLOTS).any(), also
+        assert not served_as_fill(fewer, SLOTS)[idx("neck")], also
+    assert not served_at_rest(np.zeros(S, dtype=bool), SLOTS).any()
     assert served_at_rest(np.stack([body, no_neck]), SLOTS)[:, idx("neck")].tolist() == [False, True]

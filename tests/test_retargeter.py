@@ -601,10 +601,11 @@ def test_toes_the_source_lacks_get_the_fill_not_the_network():
     np.testing.assert_allclose(quat.standardize(out[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
 
 
-def test_spine2_above_a_missing_spine1_is_the_fill_and_spine1_the_network():
-    """A source without spine1 and spine2 (P1's spine links): spine2 is served as the chain fill between the
-    network's spine1 and the observed neck, so it differs from the network's own spine2, while spine1 is
-    the network's either way (fills.served_as_fill)."""
+def test_spine1_and_spine2_a_source_lacks_are_both_its_heuristic_fill():
+    """A source without spine1 and spine2 (P1's spine links): both are served as the chain fill between the
+    observed spine and neck, exactly the network's input there (fills.heuristic_fill), not the network's
+    correction; the observed spine, neck and head keep the source's rotations (fills.served_as_fill)."""
+    from moma_rt.fills import heuristic_fill
     slots = default_slots()
     t, s = 24, slots.num_slots
     rng = np.random.default_rng(4)
@@ -615,9 +616,11 @@ def test_spine2_above_a_missing_spine1_is_the_fill_and_spine1_the_network():
     model = _TurningModel(16, 0.5, mean_local)
     served = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0)
     network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
-    i1, i2 = slots.index("spine1"), slots.index("spine2")
-    np.testing.assert_allclose(quat.standardize(served[:, i1]), quat.standardize(network[:, i1]), atol=1e-6)
-    assert np.min(quat.angle(quat.mul(quat.conj(network[:, i2]), served[:, i2]))) > 0.05
+    fill = heuristic_fill(rot, observed, slots, mean_local)
+    for name in ("spine1", "spine2"):
+        i = slots.index(name)
+        np.testing.assert_allclose(quat.standardize(served[:, i]), quat.standardize(fill[:, i]), atol=1e-5)
+        assert np.min(quat.angle(quat.mul(quat.conj(network[:, i]), served[:, i]))) > 0.05, name
     for name in ("neck", "spine", "head"):
         i = slots.index(name)
         np.testing.assert_allclose(quat.standardize(served[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
