@@ -65,7 +65,8 @@ class TrainConfig:
     # "served_fill": also the input (the heuristic fill) on the slots the runtime serves as the fill when
     # the source lacks them (``fills.served_as_fill``: finger links, head, feet, toes, ...), so the loss
     # scores exactly what the runtime serves and no capacity goes to slots whose output is thrown away; a
-    # neck the window never has is served at rest under its parent (``fills.served_at_rest``).
+    # neck the window never has, between a spine2 and head it has, is served at rest under its parent
+    # (``fills.served_at_rest``).
     loss_on: str = "served"
     # A checkpoint whose weights start this run (same model configuration): a fine-tune. The optimizer,
     # step count and schedule start afresh; resuming a run folder still takes its own checkpoint first.
@@ -132,7 +133,8 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
         given = given | torch.from_numpy(served_as_fill(seen.numpy(), slots))
     out = torch.where(given.unsqueeze(-1), batch["rotations"], pred)
     if fill:
-        # A neck the window never has is served at rest under its served parent (fills.served_at_rest).
+        # A neck the window never has (between a spine2 and head it has) is served at rest under its served
+        # parent (fills.served_at_rest).
         rest = torch.from_numpy(served_at_rest(seen.numpy(), slots)).unsqueeze(-1)
         out = torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
     return out

@@ -29,9 +29,10 @@ MIRROR = False
 # Fingers of a hand, the face or the tail that the source lacks entirely get the heuristic fill (the
 # training data's mean pose relative to the served parent), not the network's: with nothing of them in the
 # clip, its prediction was worse than the mean pose on held-out clips (P1 "no fingers", docs/model.md).
-# So do the finger links, head, feet and toes the source never has, and spine2 above a missing spine1
-# (fills.served_as_fill): the network's were worse than the fill on training clips too. A neck the source
-# never has is served at rest under its served parent (fills.served_at_rest), as a copy retarget does.
+# So do the finger links, head, feet and toes the source never has, and spine1 and spine2 when it has
+# neither (fills.served_as_fill): the network's were worse than the fill on training clips too. A neck the
+# source never has, between a spine2 and a head it has, is served at rest under its served parent
+# (fills.served_at_rest), as a copy retarget does.
 FILL_UNSUPPORTED_LEAVES = True
 
 
@@ -57,9 +58,9 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             un-mirrored prediction with the direct one (None: ``MIRROR``).
         fill_leaves: with ``keep_observed``, finger, face and tail slots of a group the source observes
             nowhere, and the other slots of ``fills.served_as_fill`` it never observes (finger links, head,
-            feet, toes, spine2 above a missing spine1), are served as the heuristic fill around their served
-            neighbours, and a neck it never observes at rest under its served parent
-            (``fills.served_at_rest``) (None: ``FILL_UNSUPPORTED_LEAVES``).
+            feet, toes, spine1 and spine2 when both are missing), are served as the heuristic fill around their
+            served neighbours, and a neck it never observes (between an observed spine2 and head) at rest
+            under its served parent (``fills.served_at_rest``) (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
