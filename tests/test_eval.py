@@ -412,3 +412,17 @@ def test_p1_bone_ends_add_the_kept_children_of_removed_joints():
     got = p1_bone_ends(rig, [2, 3])
     assert [names[j] for j in got] == ["spine1", "spine2", "neck", "clav_l", "clav_r"]
     assert p1_bone_ends(rig, [5]) == [5]  # a leaf's bone end is itself
+
+
+def test_p1_scores_a_pose_clip_too_short_for_jitter(data):
+    """Soldier's *TPose* has 2 frames: P1 scores its MSE and leaves jitter (a third difference) empty
+    instead of failing the whole run on "jerk needs at least 4 frames"."""
+    from moma_rt.evaluation.context import EvalContext
+    from moma_rt.evaluation.selection import resolve_clips
+
+    warnings.simplefilter("ignore", UserWarning)
+    clips = resolve_clips(["characters/mixamo/Soldier.glb#TPose"], data)
+    res = protocols.run_p1(clips, EvalContext(data=data, threads=1), 60)
+    assert res["rows"] and all(r["frames"] < 4 for r in res["rows"])
+    assert all(r["jitter"] is None for r in res["rows"])
+    assert all(np.isfinite(r["mse"]) for r in res["rows"])

@@ -135,7 +135,9 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
                              "mse": position_mse(p, truth, rig.height),
                              "mse_removed": position_mse(p, truth, rig.height, joints=removed_here),
                              "mse_bones": position_mse(p, truth, rig.height, joints=bones_here),
-                             "jitter": finite_or_none(metrics.jitter(p, truth, fps=full.fps))})
+                             # Jitter is a third difference: a pose clip of 2-3 frames has none.
+                             "jitter": (finite_or_none(metrics.jitter(p, truth, fps=full.fps))
+                                        if full.num_frames >= 4 else None)})
         ctx.say(f"p1: {ref.key}: {full.num_frames} frames, {time.perf_counter() - t0:.1f} s")
     return {"rows": rows, "skipped": skipped, "variants": {k: v.__doc__ for k, v in P1_VARIANTS.items()},
             "end_sites": True}
