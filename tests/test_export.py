@@ -303,3 +303,55 @@ def test_a_fine_tune_starts_from_the_given_weights(tiny_run, data, tmp_path):
     shutil.copytree(cached / "cache", tmp_path / "other" / "cache")
     with pytest.raises(ValueError, match="init_from"):
         train(cfg, tmp_path / "other", data, log=lambda *_: None)
+
+
+def test_refresh_mean_local_recomputes_the_fill_statistic_from_the_training_clips(data, tmp_path):
+    """``moma-train --refresh-mean-local``: a checkpoint whose stored mean is stale (here the head's turned by
+    10 degrees) gets the training clips' mean under the current frames back, every other entry untouched, and
+    records how far each slot's mean moved. Two real clips (Bandai, Xbot's glTF clips) stand for the data."""
+    from moma_rt import quat
+    from moma_rt.export.data import build_dataset, default_split
+    from moma_rt.export.train import main as train_main
+    from moma_rt.fills import mean_local_rotations
+
+    small = tmp_path / "data"
+    for rel in ("motions/bandai-1/data/dataset-1_walk_normal_001.bvh", "characters/mixamo/Xbot.glb"):
+        (small / rel).parent.mkdir(parents=True, exist_ok=True)
+        (small / rel).symlink_to(data / rel)
+    slots = default_slots()
+    ds = build_dataset(small, 30.0, default_split(), log=lambda *_: None)
+    clips = ds.train_clips()
+    assert len(clips) >= 2
+    want = mean_local_rotations([c.rotations for c in clips], [c.present for c in clips], slots)
+    head = slots.index("head")
+    stale = want.copy()
+    stale[head] = quat.mul(want[head], quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.radians(10.0)))
+    ckpt = tmp_path / "model.pt"
+    torch.save({"mean_local": stale.tolist(), "split": default_split().to_dict(), "config": {"fps": 30.0},
+                "step": 7, "model": {"w": torch.zeros(2)}}, ckpt)
+    assert train_main(["--refresh-mean-local", str(ckpt), "--data", str(small)]) == 0
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    np.testing.assert_allclose(np.asarray(ck["mean_local"]), want, atol=1e-12)
+    assert ck["step"] == 7 and torch.equal(ck["model"]["w"], torch.zeros(2))
+    assert ck["mean_local_refreshed"]["moved_degrees"] == {"head": pytest.approx(10.0, abs=1e-3)}
+    assert ck["mean_local_refreshed"]["train_clips"] == len(clips)
+    assert not list(tmp_path.glob(".model.pt*"))  # written atomically, no temporary left
+    assert train_main(["--refresh-mean-local", str(tmp_path / "absent.pt"), "--data", str(small)]) == 2
+
+
+def test_the_shipped_checkpoint_holds_the_fill_statistic_of_the_current_frames(data):
+    """The shipped model's mean local rotations are those of its training clips under today's canonical frames
+    (refreshed at stop 27 after stop 23's frames moved the head's mean by 10 degrees), in the checkpoint and
+    in the ONNX model's metadata alike."""
+    import onnx
+
+    from moma_rt.export.data import MODELS_DIR, build_dataset, default_split
+    from moma_rt.fills import mean_local_rotations
+
+    ck = torch.load(MODELS_DIR / "moma_default.pt", map_location="cpu", weights_only=False)
+    meta = {p.key: p.value for p in onnx.load(str(MODELS_DIR / "moma_default.onnx")).metadata_props}
+    ds = build_dataset(data, 30.0, default_split(), log=lambda *_: None)
+    clips = ds.train_clips()
+    want = mean_local_rotations([c.rotations for c in clips], [c.present for c in clips], default_slots())
+    np.testing.assert_allclose(np.asarray(ck["mean_local"]), want, atol=1e-6)
+    np.testing.assert_allclose(ModelInfo.from_metadata(meta).mean_local_array(), want, atol=1e-6)

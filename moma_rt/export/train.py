@@ -403,6 +403,38 @@ def load_checkpoint(path: str | Path) -> tuple[MaskedPoseAutoencoder, dict]:
     return model, ck
 
 
+def refresh_mean_local(checkpoint: Path, data: Path, log=print) -> np.ndarray:
+    """Recompute a checkpoint's fill statistic, the training clips' mean local rotation per slot (``mean_local``),
+    from ``data`` under the current canonicalisation, and write the checkpoint back (atomically). -> (S, 4)
+
+    The statistic is data, not weights: a change to the canonical frames after training (stop 23's frames of
+    bones that end in an end site turned the head's mean by 10 degrees and the feet's by 8) leaves the stored
+    one describing frames the runtime no longer builds. The training clips are those of the checkpoint's own
+    split; the angle each slot's mean moved is logged and kept in ``mean_local_refreshed``."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    split_doc = ck.get("split") or default_split().to_dict()
+    split = Split(tuple(split_doc["held_out_characters"]), tuple(split_doc["held_out_clips"]),
+                  str(split_doc.get("version", "1")))
+    slots = default_slots()
+    ds = build_dataset(data, float(ck.get("config", {}).get("fps", 30.0)), split, log=lambda *_: None)
+    clips = ds.train_clips()
+    mean_local = mean_local_rotations([c.rotations for c in clips], [c.present for c in clips], slots)
+    old = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
+    moved = np.degrees(2.0 * np.arccos(np.clip(np.abs(np.sum(old * mean_local, axis=-1)), 0.0, 1.0)))
+    for s in np.argsort(-moved)[:5]:
+        log(f"  {slots.names[s]}: moved {moved[s]:.2f} degrees")
+    ck["mean_local"] = mean_local.tolist()
+    ck["mean_local_refreshed"] = {"train_clips": len(clips),
+                                  "moved_degrees": {slots.names[s]: round(float(moved[s]), 3)
+                                                    for s in np.flatnonzero(moved > 0.01)}}
+    tmp = checkpoint.with_name(f".{checkpoint.name}.tmp")
+    torch.save(ck, tmp)
+    os.replace(tmp, checkpoint)
+    log(f"refreshed mean_local of {checkpoint} from {len(clips)} training clips (largest move "
+        f"{moved.max():.2f} degrees)")
+    return mean_local
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="moma-train", description="Train the MoMa masked pose auto-encoder on the CPU.")
     p.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "models" / "train_config.json"),
@@ -411,8 +443,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default=None, help="data folder (default: $MOMA_DATA or ../shared/data)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this many minutes")
+    p.add_argument("--refresh-mean-local", metavar="CHECKPOINT", default=None,
+                   help="no training: recompute CHECKPOINT's fill statistic (the training clips' mean local "
+                        "rotations) under the current canonical frames and write it back")
     args = p.parse_args(argv)
     from ..errors import MomaError
+    if args.refresh_mean_local:
+        data = Path(args.data) if args.data else data_dir()
+        checkpoint = Path(args.refresh_mean_local)
+        if not data.is_dir() or not checkpoint.is_file():
+            missing = data if not data.is_dir() else checkpoint
+            print(f"moma-train: {missing} not found", file=sys.stderr)
+            return 2
+        refresh_mean_local(checkpoint, data)
+        return 0
     try:
         cfg = TrainConfig.load(args.config)
     except (OSError, json.JSONDecodeError, TypeError) as exc:
