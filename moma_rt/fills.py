@@ -32,6 +32,17 @@ FINGER_BEND_SHARE = 0.5
 # Rule 1 of chain_fill with a mean pose: how far a missing link lies from its parent's estimate (0) toward
 # its child's (1). Chosen on training windows (docs/model.md, "A mean-corrected between").
 BETWEEN_CHILD_SHARE = 0.7
+# Per-slot overrides of that share. Empty for the shipped model, whose network learned its corrections on
+# the common share: stop 27 fitted one per slot on training clips (benchmarks/fit_between_shares.py; a
+# clavicle 0.4, a forearm 1.0, ...), which made the fill itself much better (whole-clip Table 4, 8 slots,
+# 0.84 -> 0.64x the mean pose) but the network's output on it only level, so they wait for a model trained
+# on them (docs/model.md, stop 27).
+BETWEEN_CHILD_SHARES: dict[str, float] = {}
+
+
+def between_child_share(name: str) -> float:
+    """Rule 1's share toward the child's estimate for the slot ``name`` (``BETWEEN_CHILD_SHARES``)."""
+    return BETWEEN_CHILD_SHARES.get(name, BETWEEN_CHILD_SHARE)
 
 
 def same_chain_as_parent(slots: SlotSet) -> np.ndarray:
@@ -103,7 +114,7 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot half
        way on the slerp from its parent's rotation to that link's; with ``fallback_local``, on the slerp
        from what the parent says (its rotation times the slot's mean local rotation) to what the link says
-       (its rotation times the inverse of its own), ``BETWEEN_CHILD_SHARE`` of the way;
+       (its rotation times the inverse of its own), :func:`between_child_share` of the way;
     2. nearest-parent: else the local rotation of the parent, when the parent's own local rotation is data
        on the same chain (``index3`` copies ``index2``'s bend; ``spine1`` copies ``spine``'s when ``spine2``
        is missing too, and ``spine2`` then lies between it and the neck by rule 1); a finger's copy
@@ -158,11 +169,11 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
             hit = np.flatnonzero(~found & seen[rows, d] & ((k == 0) | ~copy))
             if hit.size and k == 0 and mean is not None:
                 # Two estimates of the slot: its parent's rotation times its mean local rotation, and its
-                # child's times the inverse of the child's; BETWEEN_CHILD_SHARE of the way to the second.
+                # child's times the inverse of the child's; the slot's share of the way to the second.
                 from_parent = quat.mul(parent[hit], np.broadcast_to(mean[s], parent[hit].shape))
                 child = out[rows[hit], :, d]
                 from_child = quat.mul(child, np.broadcast_to(quat.conj(mean[d]), child.shape))
-                filled[hit] = quat.slerp(from_parent, from_child, BETWEEN_CHILD_SHARE)
+                filled[hit] = quat.slerp(from_parent, from_child, between_child_share(slots.names[s]))
             elif hit.size:
                 filled[hit] = quat.slerp(parent[hit], out[rows[hit], :, d], 1.0 / (k + 2))
             found |= seen[rows, d]

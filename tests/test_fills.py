@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from moma_rt import quat
-from moma_rt.fills import (BETWEEN_CHILD_SHARE, FINGER_BEND_SHARE, chain_children, chain_fill,
+from moma_rt.fills import (BETWEEN_CHILD_SHARE, FINGER_BEND_SHARE, between_child_share, chain_children, chain_fill,
                            heuristic_fill, mean_local_rotations, same_chain_as_parent, temporal_fill)
 from moma_rt.slots import default_slots
 
@@ -158,8 +158,8 @@ def test_a_missing_link_with_the_next_one_seen_lies_half_way():
 
 def test_with_a_mean_pose_a_missing_link_lies_between_what_its_parent_and_its_child_say():
     """spine1 missing, spine2 seen, a mean pose given: spine1 is on the slerp from spine times spine1's mean
-    local rotation to spine2 times the inverse of spine2's, at BETWEEN_CHILD_SHARE; exact for a spine at
-    its mean pose, whatever the hips do."""
+    local rotation to spine2 times the inverse of spine2's, at spine1's share; exact for a spine at its mean
+    pose, whatever the hips do."""
     t = 4
     mean = random_rotations((S,), seed=14, scale=0.3)
     rot = random_rotations((t, S), seed=15)
@@ -169,12 +169,40 @@ def test_with_a_mean_pose_a_missing_link_lies_between_what_its_parent_and_its_ch
     spine, spine2 = rot[:, idx("spine")], rot[:, idx("spine2")]
     from_parent = quat.mul(spine, np.broadcast_to(mean[idx("spine1")], (t, 4)))
     from_child = quat.mul(spine2, np.broadcast_to(quat.conj(mean[idx("spine2")]), (t, 4)))
-    same_rotation(out[:, idx("spine1")], quat.slerp(from_parent, from_child, np.full((t, 1), BETWEEN_CHILD_SHARE)))
+    same_rotation(out[:, idx("spine1")], quat.slerp(from_parent, from_child,
+                                                    np.full((t, 1), between_child_share("spine1"))))
     # At the mean pose both estimates are the truth.
     rot[:, idx("spine1")] = quat.mul(spine, np.broadcast_to(mean[idx("spine1")], (t, 4)))
     rot[:, idx("spine2")] = quat.mul(rot[:, idx("spine1")], np.broadcast_to(mean[idx("spine2")], (t, 4)))
     out = chain_fill(np.where(seen[None, :, None], rot, 0.0), seen, SLOTS, mean)
     same_rotation(out[:, idx("spine1")], rot[:, idx("spine1")])
+
+
+@pytest.mark.parametrize("name", ["clavicle_l", "lower_arm_r", "upper_leg_l", "tail2"])
+def test_each_missing_link_lies_at_its_own_share_between_its_parent_and_child(name, monkeypatch):
+    """Rule 1's share can be set per slot (``BETWEEN_CHILD_SHARES``, stop 27): with the shares stop 27 fitted,
+    a clavicle sits near what its parent says (0.4 toward the upper arm's estimate), a forearm at what its
+    hand says (1.0); a slot not listed (a tail link) keeps the common 0.7."""
+    import moma_rt.fills as fills_module
+    from moma_rt.fills import chain_children
+    monkeypatch.setattr(fills_module, "BETWEEN_CHILD_SHARES", {"clavicle_l": 0.4, "lower_arm_r": 1.0, "upper_leg_l": 0.4})
+    BETWEEN_CHILD_SHARES = fills_module.BETWEEN_CHILD_SHARES
+    t = 3
+    mean = random_rotations((S,), seed=24, scale=0.3)
+    rot = random_rotations((t, S), seed=25)
+    s = idx(name)
+    child = int(chain_children(SLOTS)[s, 0])
+    seen = np.ones(S, dtype=bool)
+    seen[s] = False
+    out = chain_fill(rot, seen, SLOTS, mean)
+    parent = rot[:, int(SLOTS.parents[s])]
+    from_parent = quat.mul(parent, np.broadcast_to(mean[s], (t, 4)))
+    from_child = quat.mul(rot[:, child], np.broadcast_to(quat.conj(mean[child]), (t, 4)))
+    share = BETWEEN_CHILD_SHARES.get(name, BETWEEN_CHILD_SHARE)
+    assert between_child_share(name) == share
+    same_rotation(out[:, s], quat.slerp(from_parent, from_child, np.full((t, 1), share)))
+    if share == 1.0:
+        same_rotation(out[:, s], from_child)
 
 
 def test_two_missing_spine_links_take_the_spine_bend_then_lie_half_way_to_the_neck():
