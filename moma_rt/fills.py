@@ -34,9 +34,9 @@ FINGER_BEND_SHARE = 0.5
 BETWEEN_CHILD_SHARE = 0.7
 # Per-slot overrides of that share. Empty for the shipped model, whose network learned its corrections on
 # the common share: stop 27 fitted one per slot on training clips (benchmarks/fit_between_shares.py; a
-# clavicle 0.4, a forearm 1.0, ...), which made the fill itself much better (whole-clip Table 4, 8 slots,
-# 0.84 -> 0.64x the mean pose) but the network's output on it only level, so they wait for a model trained
-# on them (docs/model.md, stop 27).
+# clavicle 0.4, a forearm 1.0, ...) with one slot missing at a time; on whole-clip Table 4 they helped one
+# training sample's fill (8 slots 0.84 -> 0.64x the mean pose) and hurt another's, and the network's output
+# on them was level or worse (docs/model.md, stop 27).
 BETWEEN_CHILD_SHARES: dict[str, float] = {}
 
 
