@@ -184,9 +184,8 @@ def test_each_missing_link_lies_at_its_own_share_between_its_parent_and_child(na
     a clavicle sits near what its parent says (0.4 toward the upper arm's estimate), a forearm at what its
     hand says (1.0); a slot not listed (a tail link) keeps the common 0.7."""
     import moma_rt.fills as fills_module
-    from moma_rt.fills import chain_children
-    monkeypatch.setattr(fills_module, "BETWEEN_CHILD_SHARES", {"clavicle_l": 0.4, "lower_arm_r": 1.0, "upper_leg_l": 0.4})
-    BETWEEN_CHILD_SHARES = fills_module.BETWEEN_CHILD_SHARES
+    fitted = {"clavicle_l": 0.4, "lower_arm_r": 1.0, "upper_leg_l": 0.4}
+    monkeypatch.setattr(fills_module, "BETWEEN_CHILD_SHARES", fitted)
     t = 3
     mean = random_rotations((S,), seed=24, scale=0.3)
     rot = random_rotations((t, S), seed=25)
@@ -198,7 +197,7 @@ def test_each_missing_link_lies_at_its_own_share_between_its_parent_and_child(na
     parent = rot[:, int(SLOTS.parents[s])]
     from_parent = quat.mul(parent, np.broadcast_to(mean[s], (t, 4)))
     from_child = quat.mul(rot[:, child], np.broadcast_to(quat.conj(mean[child]), (t, 4)))
-    share = BETWEEN_CHILD_SHARES.get(name, BETWEEN_CHILD_SHARE)
+    share = fitted.get(name, BETWEEN_CHILD_SHARE)
     assert between_child_share(name) == share
     same_rotation(out[:, s], quat.slerp(from_parent, from_child, np.full((t, 1), share)))
     if share == 1.0:

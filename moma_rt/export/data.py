@@ -48,7 +48,11 @@ class Split:
 
     @classmethod
     def load(cls, path: str | Path) -> "Split":
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        return cls.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+
+    @classmethod
+    def from_dict(cls, doc: dict) -> "Split":
+        """The split of :meth:`to_dict`'s form (a split file, or the one a checkpoint keeps)."""
         return cls(tuple(doc["held_out_characters"]), tuple(doc["held_out_clips"]), str(doc.get("version", "1")))
 
     def to_dict(self) -> dict:

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .. import quat
 from ..paths import data_dir
 from ..slots import default_slots
 from ..fills import mean_local_rotations, served_as_fill, served_at_rest
@@ -412,15 +413,13 @@ def refresh_mean_local(checkpoint: Path, data: Path, log=print) -> np.ndarray:
     one describing frames the runtime no longer builds. The training clips are those of the checkpoint's own
     split; the angle each slot's mean moved is logged and kept in ``mean_local_refreshed``."""
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    split_doc = ck.get("split") or default_split().to_dict()
-    split = Split(tuple(split_doc["held_out_characters"]), tuple(split_doc["held_out_clips"]),
-                  str(split_doc.get("version", "1")))
+    split = Split.from_dict(ck["split"]) if ck.get("split") else default_split()
     slots = default_slots()
     ds = build_dataset(data, float(ck.get("config", {}).get("fps", 30.0)), split, log=lambda *_: None)
     clips = ds.train_clips()
     mean_local = mean_local_rotations([c.rotations for c in clips], [c.present for c in clips], slots)
     old = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
-    moved = np.degrees(2.0 * np.arccos(np.clip(np.abs(np.sum(old * mean_local, axis=-1)), 0.0, 1.0)))
+    moved = np.degrees(quat.angle(quat.mul(quat.conj(old), mean_local)))
     for s in np.argsort(-moved)[:5]:
         log(f"  {slots.names[s]}: moved {moved[s]:.2f} degrees")
     ck["mean_local"] = mean_local.tolist()
