@@ -644,3 +644,35 @@ def test_a_neck_the_source_never_has_is_served_at_rest_under_its_served_parent()
     np.testing.assert_allclose(quat.standardize(served[:, neck]), quat.standardize(served[:, spine2]), atol=1e-6)
     np.testing.assert_allclose(quat.standardize(served[:, head]), quat.standardize(rot[:, head]), atol=1e-5)
     assert np.min(quat.angle(quat.mul(quat.conj(network[:, neck]), served[:, neck]))) > 0.05
+
+
+def test_a_clip_shorter_than_the_window_is_served_as_training_fills_it(tiny):
+    """Training fills a short clip's window by holding its last frame; the runtime does the same, so a pose
+    (1-3 frames) is never a window the network has not seen."""
+    motion, target = _pair("bandai-xbot")
+    src = canonical_rig(motion.skeleton, motion=motion)
+    tgt = canonical_rig(target.skeleton)
+    session = tiny.session
+    rot = src.slot_rotations(motion.slice(100, 103))
+    observed = src.present.copy()
+    observed[[src.slots.index("spine1"), src.slots.index("lower_arm_l")]] = False
+    held = np.concatenate([rot, np.repeat(rot[-1:], session.window - 3, axis=0)])
+    for keep in (True, False):
+        short = predict_slot_rotations(session, rot, observed, tgt.static_token(), keep_observed=keep)
+        assert short.shape == rot.shape
+        full = predict_slot_rotations(session, held, observed, tgt.static_token(), keep_observed=keep)
+        np.testing.assert_allclose(short, full[:3], atol=1e-12)
+    # A per-frame mask is held with the frames; a single frame works too.
+    per_frame = np.broadcast_to(observed, rot.shape[:2]).copy()
+    per_frame[1, src.slots.index("hand_r")] = False
+    short = predict_slot_rotations(session, rot, per_frame, tgt.static_token())
+    full = predict_slot_rotations(session, held, np.concatenate([per_frame, np.repeat(per_frame[-1:],
+                                  session.window - 3, axis=0)]), tgt.static_token())
+    np.testing.assert_allclose(short, full[:3], atol=1e-12)
+    one = predict_slot_rotations(session, rot[:1], observed, tgt.static_token())
+    assert one.shape == (1,) + rot.shape[1:] and np.all(np.isfinite(one))
+    # Not what a window of the clip's own 3 frames gives (before stop 28): the output depends on the window.
+    three = SimpleNamespace(window=3, info=session.info, run=session.run)
+    own = predict_slot_rotations(three, rot, observed, tgt.static_token(), keep_observed=False)
+    assert not np.allclose(own, predict_slot_rotations(session, rot, observed, tgt.static_token(),
+                                                       keep_observed=False), atol=1e-6)

@@ -72,6 +72,17 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     t, s = slot_rotations.shape[:2]
     hips = session.info.slots.index("hips")
     observed = np.asarray(observed, dtype=bool)
+    if 0 < t < session.window:
+        # Training fills a short clip's window by holding its last frame (export/batches.py), so the network
+        # never saw a window shorter than its own; a pose or a clip under one window is served the same way.
+        # Run on the window-long clip and keep the clip's own frames (P1 on a 3-frame T-pose: 52x its input's
+        # error in a 3-frame window; docs/model.md, stop 28).
+        held = np.concatenate([slot_rotations, np.repeat(slot_rotations[-1:], session.window - t, axis=0)])
+        if observed.ndim == 2:
+            observed = np.concatenate([observed, np.repeat(observed[-1:], session.window - t, axis=0)])
+        return predict_slot_rotations(session, held, observed, target_static, keep_observed=keep_observed,
+                                      batch_size=batch_size, hop=hop, smooth_frames=smooth_frames, gaps=gaps,
+                                      mirror=mirror, fill_leaves=fill_leaves)[:t]
     # The heading per frame is small (T, 4); the heading-free inputs are made per batch of windows, so no
     # clip-long copy of the inputs exists besides the caller's. Same values as features.network_input.
     yaw = features.heading(slot_rotations[:, hips])
