@@ -75,11 +75,12 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     if 0 < t < session.window:
         # Training fills a short clip's window by holding its last frame (export/batches.py), so the network
         # never saw a window shorter than its own; a pose or a clip under one window is served the same way.
-        # Run on the window-long clip and keep the clip's own frames (P1 on a 3-frame T-pose: 52x its input's
-        # error in a 3-frame window; docs/model.md, stop 28).
-        held = np.concatenate([slot_rotations, np.repeat(slot_rotations[-1:], session.window - t, axis=0)])
+        # Run on the window-long clip and keep the clip's own frames (P1 on a 2-frame T-pose: 52x its input's
+        # error in a 2-frame window; docs/model.md, stop 28).
+        frames = np.minimum(np.arange(session.window), t - 1)
+        held = slot_rotations[frames]
         if observed.ndim == 2:
-            observed = np.concatenate([observed, np.repeat(observed[-1:], session.window - t, axis=0)])
+            observed = observed[frames]
         return predict_slot_rotations(session, held, observed, target_static, keep_observed=keep_observed,
                                       batch_size=batch_size, hop=hop, smooth_frames=smooth_frames, gaps=gaps,
                                       mirror=mirror, fill_leaves=fill_leaves)[:t]
