@@ -11,7 +11,9 @@
 
 B is dynamic; W is dynamic up to ``window``. Metadata (``metadata_props``, all strings) under the keys
 below; the runtime refuses a model whose ``contract_version`` it does not know. Contract 2 (model v2) adds
-``moma.mean_local``, the fill's per-slot mean local rotations, and ``moma.flops_per_frame``.
+``moma.mean_local``, the fill's per-slot mean local rotations, and ``moma.flops_per_frame``; a contract-2
+model may carry ``moma.finger_coupling``, the fill's fitted relation between finger links
+(``moma_rt.fills.fit_finger_coupling``; without it the fill copies half the parent link's bend).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ KEY_KEEP_OBSERVED = "moma.keep_observed"  # "1": observed slots keep their input
 KEY_FEATURES = "moma.features"      # feature convention: "canonical-heading-free-v1"
 KEY_MEAN_LOCAL = "moma.mean_local"  # contract 2: JSON (S, 4), the fill's mean local rotation per slot
 KEY_FLOPS = "moma.flops_per_frame"  # floating-point operations (2 x multiply-adds) per output frame
+KEY_FINGER_COUPLING = "moma.finger_coupling"  # optional: JSON {"index3_l<index1_l": (4, 3)}, the fill's coupling
 
 FEATURES = "canonical-heading-free-v1"
 REQUIRED_KEYS = (KEY_CONTRACT, KEY_SLOTS, KEY_WINDOW, KEY_FPS, KEY_QUAT_ORDER, KEY_ATTENTION, KEY_FEATURES)
@@ -61,6 +64,7 @@ class ModelInfo:
     training: dict
     mean_local: tuple | None = None  # contract 2: (S, 4) nested tuples; None: contract 1 (zeros in)
     flops_per_frame: float | None = None
+    finger_coupling: dict | None = None  # {"slot<ancestor": (4, 3) nested lists}; None: rule 2 as written
 
     @property
     def fills_input(self) -> bool:
@@ -71,6 +75,12 @@ class ModelInfo:
         import numpy as np
 
         return None if self.mean_local is None else np.asarray(self.mean_local, dtype=np.float64)
+
+    def coupling(self):
+        """The fill's finger coupling keyed by slot indices (``moma_rt.fills.FingerCoupling``), or None."""
+        from .fills import coupling_from_json
+
+        return None if not self.finger_coupling else coupling_from_json(self.finger_coupling, self.slots)
 
     def to_metadata(self) -> dict[str, str]:
         return {
@@ -85,7 +95,9 @@ class ModelInfo:
             KEY_FEATURES: FEATURES,
         } | ({KEY_MEAN_LOCAL: json.dumps([[round(float(x), 8) for x in q] for q in self.mean_local])}
              if self.mean_local is not None else {}) | (
-            {KEY_FLOPS: repr(float(self.flops_per_frame))} if self.flops_per_frame is not None else {})
+            {KEY_FLOPS: repr(float(self.flops_per_frame))} if self.flops_per_frame is not None else {}) | (
+            {KEY_FINGER_COUPLING: json.dumps(self.finger_coupling, separators=(",", ":"))}
+            if self.finger_coupling else {})
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], source: str = "model") -> "ModelInfo":
@@ -115,6 +127,11 @@ class ModelInfo:
                 if any(len(q) != 4 for q in mean_local):
                     raise ModelError(f"{KEY_MEAN_LOCAL} is not a list of quaternions", path=source)
             flops = float(meta[KEY_FLOPS]) if KEY_FLOPS in meta else None
+            coupling = json.loads(meta[KEY_FINGER_COUPLING]) if KEY_FINGER_COUPLING in meta else None
+            if coupling is not None:
+                from .fills import coupling_from_json
+
+                coupling_from_json(coupling, slots)  # a ValueError names the bad entry
         except ModelError:
             raise
         except (ValueError, json.JSONDecodeError) as exc:
@@ -124,4 +141,4 @@ class ModelInfo:
         if window < 1 or not fps > 0:
             raise ModelError(f"bad window {window} or fps {fps} in model metadata", path=source)
         return cls(version, slots, window, fps, meta[KEY_ATTENTION], meta.get(KEY_KEEP_OBSERVED, "1") == "1",
-                   training, mean_local, flops)
+                   training, mean_local, flops, coupling)

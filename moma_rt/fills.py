@@ -11,6 +11,8 @@ any leading batch axes; ``observed`` is ``(..., T, S)`` (or anything that broadc
   slot, the local rotation of its nearest observed ancestor on the same chain (``index3`` from ``index2``:
   the "nearest-parent" fill); with nothing on its chain it takes ``fallback_local`` (the rest pose,
   identity, or the training data's mean local rotation of that slot, :func:`mean_local_rotations`).
+  A finger link under a seen link of its finger can instead follow a fitted coupling
+  (:func:`fit_finger_coupling`: the training data's linear relation between the links' bends).
 - :func:`heuristic_fill`: the two in that order; every slot comes out a unit quaternion.
 
 The network (model v2, ``moma_rt.export.model``) receives this fill for the unobserved tokens and predicts a
@@ -38,6 +40,16 @@ BETWEEN_CHILD_SHARE = 0.7
 # training sample's fill (8 slots 0.84 -> 0.64x the mean pose) and hurt another's, and the network's output
 # on them was level or worse (docs/model.md, stop 27).
 BETWEEN_CHILD_SHARES: dict[str, float] = {}
+
+
+# Ridge weight of the finger coupling's fit (:func:`fit_finger_coupling`), per frame of data; it pulls the
+# fit toward the shipped rule 2 (half the parent's bend, half the mean pose). Chosen by leaving each
+# training clip with fingers out in turn (docs/model.md, "Stop 29").
+FINGER_COUPLING_RIDGE = 0.3
+
+# A fitted finger coupling: ``{(slot, seen_ancestor): (4, 3) matrix}``, slot indices of one finger; the
+# slot's local rotation vector is ``[rotvec(local of the ancestor), 1] @ matrix``.
+FingerCoupling = dict[tuple[int, int], np.ndarray]
 
 
 def between_child_share(name: str) -> float:
@@ -107,8 +119,131 @@ def chain_children(slots: SlotSet, depth: int = 4) -> np.ndarray:
     return out
 
 
+def finger_ancestors(slots: SlotSet, s: int) -> list[int]:
+    """The links above finger slot ``s`` on its own finger, nearest first (``index3``: ``index2``,
+    ``index1``); empty for a slot that is not a finger's."""
+    out: list[int] = []
+    if slots.kinds[s] != "finger":
+        return out
+    a = int(slots.parents[s])
+    while a >= 0 and slots.kinds[a] == "finger" and slots.chains[a] == slots.chains[s]:
+        out.append(a)
+        a = int(slots.parents[a])
+    return out
+
+
+def whole_fingers(present: np.ndarray, slots: SlotSet) -> np.ndarray:
+    """Per slot, whether it is a link of a finger the rig has whole: every link from the first to the tip,
+    and the hand. (S,) bool -> (S,) bool"""
+    present = np.asarray(present, dtype=bool)
+    out = np.zeros(slots.num_slots, dtype=bool)
+    for s in range(slots.num_slots):
+        if slots.kinds[s] != "finger":
+            continue
+        finger = [i for i in range(slots.num_slots) if slots.kinds[i] == "finger"
+                  and slots.chains[i] == slots.chains[s] and slots.groups[i] == slots.groups[s]]
+        first = [i for i in finger if slots.kinds[int(slots.parents[i])] != "finger"]
+        hands = [int(slots.parents[i]) for i in first]
+        out[s] = present[finger].all() and present[hands].all()
+    return out
+
+
+def local_rotvecs(rotations: np.ndarray, slots: SlotSet, s: int) -> np.ndarray:
+    """Slot ``s``'s rotation relative to its parent slot as a rotation vector. (..., S, 4) -> (..., 3)"""
+    p = int(slots.parents[s])
+    return quat.to_rotvec(quat.standardize(quat.mul(quat.conj(rotations[..., p, :]), rotations[..., s, :])))
+
+
+def _rule2_prior(slots: SlotSet, s: int, a: int, mean_log: np.ndarray) -> np.ndarray:
+    """Rule 2 of :func:`chain_fill` on fingers, linearised in rotation vectors: each link down from ``a``
+    takes FINGER_BEND_SHARE of its parent's bend and the rest of its mean. (4, 3)"""
+    prior = np.vstack([np.eye(3), np.zeros((1, 3))])
+    for link in reversed([s] + finger_ancestors(slots, s)[:finger_ancestors(slots, s).index(a)]):
+        prior = FINGER_BEND_SHARE * prior
+        prior[3] += (1.0 - FINGER_BEND_SHARE) * mean_log[link]
+    return prior
+
+
+def fit_finger_coupling(clips, present, slots: SlotSet, fallback_local: np.ndarray,
+                        ridge: float = FINGER_COUPLING_RIDGE) -> FingerCoupling:
+    """Fit, per finger link and each link above it on its finger, the linear relation between the upper
+    link's bend and the lower one's (rotation vectors of local rotations, with an intercept), by ridge
+    regression toward rule 2 of :func:`chain_fill` (the prior, so little data leaves the shipped rule).
+    Fingers bend together (a curled index curls all three links), which rule 2's copy of half the parent's
+    bend captures only on average.
+
+    Args:
+        clips: iterable of heading-free canonical slot rotations, each (T, S, 4).
+        present: iterable of the slots each clip has, each (S,) bool.
+        fallback_local: the mean local rotation per slot, rule 2's prior. (S, 4)
+        ridge: penalty on the departure from the prior, per frame of data.
+
+    Returns:
+        ``{(slot, ancestor): (4, 3)}`` for every pair with data in some clip.
+    """
+    mean_log = quat.to_rotvec(quat.standardize(np.asarray(fallback_local, dtype=np.float64)))
+    xs: dict[tuple[int, int], list] = {}
+    ys: dict[tuple[int, int], list] = {}
+    for rot, has in zip(clips, present):
+        rot = np.asarray(rot, dtype=np.float64)
+        has = np.asarray(has, dtype=bool)
+        # Only whole fingers: a rig with fewer links (a stylised robot's two-link finger) spreads one bend
+        # over them differently (stop 29: fitted with those too, the coupling was worse than rule 2 on
+        # Mixamo training clips).
+        for s in np.flatnonzero(whole_fingers(has, slots)):
+            for a in finger_ancestors(slots, s):
+                xs.setdefault((s, a), []).append(local_rotvecs(rot, slots, a))
+                ys.setdefault((s, a), []).append(local_rotvecs(rot, slots, s))
+    out: FingerCoupling = {}
+    for key in xs:
+        x = np.concatenate(xs[key])
+        xa = np.hstack([x, np.ones((len(x), 1))])
+        y = np.concatenate(ys[key])
+        prior = _rule2_prior(slots, key[0], key[1], mean_log)
+        gram = xa.T @ xa + ridge * len(x) * np.eye(4)
+        out[key] = prior + np.linalg.solve(gram, xa.T @ (y - xa @ prior))
+    return out
+
+
+def coupling_to_json(coupling: FingerCoupling, slots: SlotSet) -> dict[str, list]:
+    """``{"index3_l<index1_l": (4, 3) nested lists}``, the form kept in checkpoints and model metadata."""
+    return {f"{slots.names[s]}<{slots.names[a]}": [[round(float(v), 8) for v in row] for row in m]
+            for (s, a), m in sorted(coupling.items())}
+
+
+def coupling_from_json(data: dict, slots: SlotSet) -> FingerCoupling:
+    """Inverse of :func:`coupling_to_json`; a ValueError names an unknown slot or a bad matrix."""
+    out: FingerCoupling = {}
+    for key, rows in data.items():
+        names = key.split("<")
+        if len(names) != 2 or not set(names) <= set(slots.names):
+            raise ValueError(f"finger coupling {key!r}: not 'slot<ancestor' of known slots")
+        m = np.asarray(rows, dtype=np.float64)
+        if m.shape != (4, 3) or not np.isfinite(m).all():
+            raise ValueError(f"finger coupling {key!r}: expected a finite 4 x 3 matrix, got shape {m.shape}")
+        out[(slots.index(names[0]), slots.index(names[1]))] = m
+    return out
+
+
+def _coupled_local(out: np.ndarray, rows: np.ndarray, seen: np.ndarray, slots: SlotSet, s: int,
+                   coupling: FingerCoupling, local: np.ndarray) -> np.ndarray:
+    """Rule 2's local rotation of finger slot ``s`` replaced, in the rows where the nearest seen link above
+    it on its finger has a fitted coupling, by the coupling's prediction. (R, T, 4) -> (R, T, 4)"""
+    local = local.copy()
+    unseen_between = np.ones(rows.size, dtype=bool)
+    for a in finger_ancestors(slots, s):
+        hit = np.flatnonzero(unseen_between & seen[rows, a])
+        m = coupling.get((s, a))
+        if hit.size and m is not None:
+            x = local_rotvecs(out[rows[hit]], slots, a)
+            local[hit] = quat.from_rotvec(x @ m[:3] + m[3])
+        unseen_between &= ~seen[rows, a]
+    return local
+
+
 def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
-               fallback_local: np.ndarray | None = None) -> np.ndarray:
+               fallback_local: np.ndarray | None = None,
+               coupling: FingerCoupling | None = None) -> np.ndarray:
     """Slots not ``seen`` filled from their neighbours on the chain, parents first:
 
     1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot half
@@ -118,7 +253,8 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     2. nearest-parent: else the local rotation of the parent, when the parent's own local rotation is data
        on the same chain (``index3`` copies ``index2``'s bend; ``spine1`` copies ``spine``'s when ``spine2``
        is missing too, and ``spine2`` then lies between it and the neck by rule 1); a finger's copy
-       is shrunk toward ``fallback_local`` (``FINGER_BEND_SHARE``);
+       is shrunk toward ``fallback_local`` (``FINGER_BEND_SHARE``), or, with ``coupling``, follows the
+       fitted relation to the nearest seen link of its finger (:func:`fit_finger_coupling`);
     3. else between a seen slot further down the chain, at the slot's share of the links between;
     4. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
 
@@ -129,6 +265,7 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
         rotations: slot rotations, valid where ``seen``. (..., T, S, 4)
         seen: slots with data in every frame (observed, or temporally filled). (..., S) bool
         fallback_local: local rotation of a slot with nothing on its chain to go by. (S, 4) or None
+        coupling: fitted finger coupling (:func:`fit_finger_coupling`), or None: rule 2 as written.
 
     Returns:
         (..., T, S, 4) float64.
@@ -155,6 +292,8 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
             if mean is not None and slots.kinds[s] == "finger":
                 # A finger's copied bend, shrunk toward the mean pose (FINGER_BEND_SHARE of the way from it).
                 local = quat.slerp(np.broadcast_to(fallback, local.shape), local, FINGER_BEND_SHARE)
+            if coupling:
+                local = _coupled_local(out, rows, seen, slots, s, coupling, local)
             local = np.where(copy[:, None, None], local, fallback)
         else:
             copy = np.zeros(rows.size, dtype=bool)
@@ -258,13 +397,14 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
 
 
 def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,
-                   fallback_local: np.ndarray | None = None) -> np.ndarray:
+                   fallback_local: np.ndarray | None = None,
+                   coupling: FingerCoupling | None = None) -> np.ndarray:
     """Temporal interpolation where a slot is observed in some frame, then the chain fill for the rest.
     (..., T, S, 4), (..., T, S) or (S,) bool -> (..., T, S, 4) unit quaternions, observed entries unchanged."""
     q = np.asarray(rotations, dtype=np.float64)
     obs = np.broadcast_to(np.asarray(observed, dtype=bool), q.shape[:-1])
     filled, seen = temporal_fill(q, obs)
-    return quat.normalize(chain_fill(filled, seen, slots, fallback_local))
+    return quat.normalize(chain_fill(filled, seen, slots, fallback_local, coupling))
 
 
 def mean_local_rotations(clips, present, slots: SlotSet) -> np.ndarray:

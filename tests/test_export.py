@@ -339,6 +339,68 @@ def test_refresh_mean_local_recomputes_the_fill_statistic_from_the_training_clip
     assert train_main(["--refresh-mean-local", str(tmp_path / "absent.pt"), "--data", str(small)]) == 2
 
 
+def test_fit_finger_coupling_writes_the_training_clips_coupling_into_the_checkpoint(data, tmp_path):
+    """``moma-train --fit-finger-coupling``: the checkpoint gets the coupling fitted on its split's training
+    clips with its own mean pose as the prior, every other entry untouched; data without a whole finger is
+    refused with exit 2 and the checkpoint left as it was. Xbot's glTF clips (whole fingers) and a Bandai
+    clip (none) stand for the data."""
+    from moma_rt.export.data import build_dataset, default_split
+    from moma_rt.export.train import main as train_main
+    from moma_rt.fills import coupling_to_json, fit_finger_coupling, mean_local_rotations
+
+    small = tmp_path / "data"
+    for rel in ("motions/bandai-1/data/dataset-1_walk_normal_001.bvh", "characters/mixamo/Xbot.glb"):
+        (small / rel).parent.mkdir(parents=True, exist_ok=True)
+        (small / rel).symlink_to(data / rel)
+    slots = default_slots()
+    clips = build_dataset(small, 30.0, default_split(), log=lambda *_: None).train_clips()
+    mean = mean_local_rotations([c.rotations for c in clips], [c.present for c in clips], slots)
+    want = coupling_to_json(fit_finger_coupling([c.rotations for c in clips], [c.present for c in clips], slots,
+                                                mean), slots)
+    assert len(want) == 30  # ten whole fingers, three pairs each
+    ckpt = tmp_path / "model.pt"
+    torch.save({"mean_local": mean.tolist(), "split": default_split().to_dict(), "config": {"fps": 30.0},
+                "step": 7, "model": {"w": torch.zeros(2)}}, ckpt)
+    assert train_main(["--fit-finger-coupling", str(ckpt), "--data", str(small)]) == 0
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert ck["finger_coupling"] == want
+    assert ck["step"] == 7 and torch.equal(ck["model"]["w"], torch.zeros(2)) and ck["mean_local"] == mean.tolist()
+    assert all("Xbot" in k for k in ck["finger_coupling_fitted"]["train_clips"])
+    assert not list(tmp_path.glob(".model.pt*"))
+    bandai = tmp_path / "bandai"
+    rel = "motions/bandai-1/data/dataset-1_walk_normal_001.bvh"
+    (bandai / rel).parent.mkdir(parents=True)
+    (bandai / rel).symlink_to(data / rel)
+    torch.save({"mean_local": mean.tolist(), "split": default_split().to_dict(), "config": {"fps": 30.0},
+                "step": 7, "model": {"w": torch.zeros(2)}}, ckpt)
+    assert train_main(["--fit-finger-coupling", str(ckpt), "--data", str(bandai)]) == 2
+    assert "finger_coupling" not in torch.load(ckpt, map_location="cpu", weights_only=False)
+
+
+def test_export_carries_the_checkpoints_finger_coupling_into_the_metadata(tiny_run, tmp_path):
+    import onnx
+
+    from moma_rt.export.onnx import export_onnx
+    from moma_rt.fills import coupling_from_json
+
+    _, ckpt = tiny_run
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    coupling = {"index2_l<index1_l": [[0.5, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 0.5], [0.0, 0.0, 0.25]]}
+    ck["finger_coupling"] = coupling
+    with_coupling = tmp_path / "coupled.pt"
+    torch.save(ck, with_coupling)
+    out = tmp_path / "coupled.onnx"
+    export_onnx(with_coupling, out, log=lambda *_: None)
+    info = ModelInfo.from_metadata({p.key: p.value for p in onnx.load(str(out)).metadata_props})
+    assert info.finger_coupling == coupling
+    np.testing.assert_allclose(info.coupling()[(default_slots().index("index2_l"), default_slots().index("index1_l"))],
+                               np.asarray(coupling["index2_l<index1_l"]))
+    plain = tmp_path / "plain.onnx"
+    export_onnx(ckpt, plain, log=lambda *_: None)
+    assert ModelInfo.from_metadata({p.key: p.value for p in onnx.load(str(plain)).metadata_props}
+                                   ).coupling() is None
+
+
 def test_the_shipped_checkpoint_holds_the_fill_statistic_of_the_current_frames(data):
     """The shipped model's mean local rotations are those of its training clips under today's canonical frames
     (refreshed at stop 27 after stop 23's frames moved the head's mean by 10 degrees), in the checkpoint and
@@ -355,3 +417,12 @@ def test_the_shipped_checkpoint_holds_the_fill_statistic_of_the_current_frames(d
     want = mean_local_rotations([c.rotations for c in clips], [c.present for c in clips], default_slots())
     np.testing.assert_allclose(np.asarray(ck["mean_local"]), want, atol=1e-6)
     np.testing.assert_allclose(ModelInfo.from_metadata(meta).mean_local_array(), want, atol=1e-6)
+    # And the finger coupling fitted on those clips with that mean pose (stop 29), in both files.
+    from moma_rt.fills import coupling_to_json, fit_finger_coupling
+
+    coupling = coupling_to_json(fit_finger_coupling([c.rotations for c in clips], [c.present for c in clips],
+                                                    default_slots(), np.asarray(ck["mean_local"])), default_slots())
+    assert set(ck["finger_coupling"]) == set(coupling) == set(ModelInfo.from_metadata(meta).finger_coupling)
+    for key, m in coupling.items():
+        np.testing.assert_allclose(ck["finger_coupling"][key], m, atol=1e-6)
+        np.testing.assert_allclose(ModelInfo.from_metadata(meta).finger_coupling[key], m, atol=1e-6)

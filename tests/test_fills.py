@@ -7,7 +7,8 @@ import pytest
 
 from moma_rt import quat
 from moma_rt.fills import (BETWEEN_CHILD_SHARE, FINGER_BEND_SHARE, between_child_share, chain_children, chain_fill,
-                           heuristic_fill, mean_local_rotations, same_chain_as_parent, temporal_fill)
+                           coupling_from_json, coupling_to_json, fit_finger_coupling, heuristic_fill,
+                           mean_local_rotations, same_chain_as_parent, temporal_fill, whole_fingers)
 from moma_rt.slots import default_slots
 
 SLOTS = default_slots()
@@ -419,3 +420,89 @@ def test_a_missing_neck_is_served_at_rest_only_between_an_observed_spine2_and_he
         assert not served_as_fill(fewer, SLOTS)[idx("neck")], also
     assert not served_at_rest(np.zeros(S, dtype=bool), SLOTS).any()
     assert served_at_rest(np.stack([body, no_neck]), SLOTS)[:, idx("neck")].tolist() == [False, True]
+
+
+# --------------------------------------------------------------------------------------------------------
+# finger coupling (fit_finger_coupling)
+
+def _coupled_hand(frames: int, seed: int, a2: np.ndarray, b2: np.ndarray, a3: np.ndarray, b3: np.ndarray):
+    """Canonical rotations whose index finger follows an exact linear law in rotation vectors:
+    rotvec(local index2) = rotvec(local index1) @ a2 + b2, rotvec(local index3) = ... @ a3 + b3.
+    Everything else random. (T, S, 4)"""
+    rng = np.random.default_rng(seed)
+    rot = random_rotations((frames, S), seed)
+    x1 = rng.normal(scale=0.4, size=(frames, 3))
+    hand = rot[:, idx("hand_l")]
+    rot[:, idx("index1_l")] = quat.mul(hand, quat.from_rotvec(x1))
+    rot[:, idx("index2_l")] = quat.mul(rot[:, idx("index1_l")], quat.from_rotvec(x1 @ a2 + b2))
+    rot[:, idx("index3_l")] = quat.mul(rot[:, idx("index2_l")], quat.from_rotvec(x1 @ a3 + b3))
+    return rot
+
+
+def _finger_law(seed=3):
+    rng = np.random.default_rng(seed)
+    return (0.7 * np.eye(3) + rng.normal(scale=0.1, size=(3, 3)), np.array([0.0, 0.0, 0.3]),
+            0.4 * np.eye(3) + rng.normal(scale=0.1, size=(3, 3)), np.array([0.1, 0.0, 0.2]))
+
+
+def test_the_finger_coupling_is_exact_on_fingers_that_follow_a_linear_law():
+    """Links 2 and 3 of the index follow an exact linear law of link 1's bend (rotation vectors); fitted with
+    no ridge on some clips, the coupled fill reproduces both links on another clip where they are absent, and
+    rule 2 alone does not."""
+    law = _finger_law()
+    clips = [_coupled_hand(120, seed, *law) for seed in (1, 2)]
+    present = [np.ones(S, dtype=bool)] * 2
+    mean = quat.identity((S,))
+    coupling = fit_finger_coupling(clips, present, SLOTS, mean, ridge=0.0)
+    assert {(idx("index2_l"), idx("index1_l")), (idx("index3_l"), idx("index1_l")),
+            (idx("index3_l"), idx("index2_l"))} <= set(coupling)
+    truth = _coupled_hand(30, 9, *law)
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("index2_l"), idx("index3_l")]] = False
+    coupled = chain_fill(truth, seen, SLOTS, mean, coupling)
+    same_rotation(coupled[:, idx("index2_l")], truth[:, idx("index2_l")], atol=1e-9)
+    same_rotation(coupled[:, idx("index3_l")], truth[:, idx("index3_l")], atol=1e-9)
+    plain = chain_fill(truth, seen, SLOTS, mean)
+    assert quat.angle(quat.mul(quat.conj(plain[:, idx("index3_l")]), truth[:, idx("index3_l")])).mean() > 0.05
+    # Link 3 alone absent: it follows the law through its seen parent (the pair index3 < index2).
+    seen3 = np.ones(S, dtype=bool)
+    seen3[idx("index3_l")] = False
+    same_rotation(chain_fill(truth, seen3, SLOTS, mean, coupling)[:, idx("index3_l")], truth[:, idx("index3_l")],
+                  atol=1e-9)
+
+
+def test_a_heavy_ridge_leaves_rule_two_as_written():
+    """The ridge pulls the fit toward rule 2 linearised; with the identity as the mean pose rule 2 takes half
+    the parent's rotation vector, exactly linear, so a huge ridge gives rule 2's fill."""
+    law = _finger_law()
+    clips = [_coupled_hand(60, 1, *law)]
+    mean = quat.identity((S,))
+    coupling = fit_finger_coupling(clips, [np.ones(S, dtype=bool)], SLOTS, mean, ridge=1e9)
+    truth = _coupled_hand(20, 4, *law)
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("index2_l"), idx("index3_l")]] = False
+    same_rotation(chain_fill(truth, seen, SLOTS, mean, coupling), chain_fill(truth, seen, SLOTS, mean), atol=1e-6)
+
+
+def test_the_coupling_is_fitted_on_whole_fingers_only():
+    """A rig with two links of a finger (a stylised robot) gives that finger no data."""
+    law = _finger_law()
+    present = np.ones(S, dtype=bool)
+    present[idx("index3_l")] = False
+    coupling = fit_finger_coupling([_coupled_hand(40, 1, *law)], [present], SLOTS, quat.identity((S,)), 0.0)
+    assert not any(s in (idx("index2_l"), idx("index3_l")) for s, _ in coupling)
+    assert (idx("middle2_l"), idx("middle1_l")) in coupling
+    assert whole_fingers(present, SLOTS)[idx("middle3_l")] and not whole_fingers(present, SLOTS)[idx("index1_l")]
+
+
+def test_the_coupling_round_trips_through_json_and_refuses_bad_entries():
+    coupling = fit_finger_coupling([_coupled_hand(40, 1, *_finger_law())], [np.ones(S, dtype=bool)], SLOTS,
+                                   quat.identity((S,)))
+    back = coupling_from_json(coupling_to_json(coupling, SLOTS), SLOTS)
+    assert set(back) == set(coupling)
+    for key in coupling:
+        np.testing.assert_allclose(back[key], coupling[key], atol=1e-8)
+    with pytest.raises(ValueError, match="index9_l"):
+        coupling_from_json({"index9_l<index1_l": [[0.0] * 3] * 4}, SLOTS)
+    with pytest.raises(ValueError, match="4 x 3"):
+        coupling_from_json({"index2_l<index1_l": [[0.0] * 3] * 3}, SLOTS)

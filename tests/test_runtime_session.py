@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from moma_rt import ModelError, MomaError, quat
-from moma_rt.contract import (INPUT_SOURCE_MASK, KEY_CONTRACT, KEY_FEATURES, KEY_FPS,
+from moma_rt.contract import (INPUT_SOURCE_MASK, KEY_CONTRACT, KEY_FEATURES, KEY_FINGER_COUPLING, KEY_FPS,
                               KEY_QUAT_ORDER, KEY_SLOTS, KEY_TRAINING, KEY_WINDOW, REQUIRED_KEYS)
 from moma_rt.runtime.session import ModelSession, default_threads
 from moma_rt.slots import default_slots
@@ -112,6 +112,11 @@ BROKEN = {
     "61-slots": (_drop_last_slot, "61 slots) differs from this moma-rt's"),
     "renamed-slot": (_rename_slot, "62 slots) differs from this moma-rt's"),
     "renamed-input": (_rename_input, "do not follow the contract"),
+    "bad-coupling-json": (lambda p, m: m.update({KEY_FINGER_COUPLING: "{not json"}), "malformed model metadata"),
+    "coupling-unknown-slot": (lambda p, m: m.update({KEY_FINGER_COUPLING: json.dumps(
+        {"index9_l<index1_l": [[0.0] * 3] * 4})}), "finger coupling 'index9_l<index1_l'"),
+    "coupling-bad-matrix": (lambda p, m: m.update({KEY_FINGER_COUPLING: json.dumps(
+        {"index2_l<index1_l": [[0.0] * 3] * 2})}), "4 x 3 matrix"),
 }
 
 
@@ -172,3 +177,36 @@ def test_retargeter_loads_its_model_lazily_and_refuses_a_bad_one(tiny_model, tmp
         r.retarget(clip, character, optimize=False)
     assert str(err.value).startswith(str(bad))
     assert isinstance(err.value, MomaError)
+
+
+def test_the_served_finger_links_follow_the_models_finger_coupling(tiny_model, tmp_path):
+    """A model carrying ``moma.finger_coupling``: a source with the first link of each finger and not the
+    others gets links 2 and 3 served as the coupling predicts from the observed first link (relative to it,
+    in every frame), not as rule 2's half bend; the same model without the entry serves rule 2."""
+    from moma_rt.fills import chain_fill, coupling_from_json, local_rotvecs
+    from moma_rt.runtime.network import predict_slot_rotations
+
+    slots = default_slots()
+    i1, i2, i3 = (slots.index(f"index{k}_l") for k in (1, 2, 3))
+    law = {"index2_l<index1_l": [[0.8, 0.0, 0.0], [0.0, 0.8, 0.0], [0.0, 0.0, 0.8], [0.0, 0.0, 0.4]],
+           "index3_l<index1_l": [[0.5, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 0.5], [0.0, 0.0, 0.2]]}
+    coupled = ModelSession(_edited(tiny_model, tmp_path / "coupled.onnx",
+                                   lambda p, m: m.update({KEY_FINGER_COUPLING: json.dumps(law)})), threads=1)
+    plain = ModelSession(tiny_model, threads=1)
+    assert coupled.info.coupling().keys() == coupling_from_json(law, slots).keys() and plain.info.coupling() is None
+    rng = np.random.default_rng(0)
+    t = 12
+    rot = quat.from_rotvec(rng.normal(scale=0.3, size=(t, slots.num_slots, 3)))
+    present = np.ones(slots.num_slots, dtype=bool)
+    present[[slots.index(n) for n in slots.names if slots.kinds[slots.index(n)] == "finger" and n[-3] in "23"]] = False
+    static = np.concatenate([slots.offsets, np.ones((slots.num_slots, 1))], axis=-1)
+    served = predict_slot_rotations(coupled, rot, present, static)
+    x1 = local_rotvecs(served, slots, i1)
+    np.testing.assert_allclose(x1, local_rotvecs(rot, slots, i1), atol=1e-5)  # observed: as given
+    m2, m3 = (np.asarray(law[k]) for k in ("index2_l<index1_l", "index3_l<index1_l"))
+    np.testing.assert_allclose(local_rotvecs(served, slots, i2), x1 @ m2[:3] + m2[3], atol=1e-4)
+    np.testing.assert_allclose(local_rotvecs(served, slots, i3), x1 @ m3[:3] + m3[3], atol=1e-4)
+    rule2 = predict_slot_rotations(plain, rot, present, static)
+    want = chain_fill(rule2, present, slots, plain.info.mean_local_array())
+    np.testing.assert_allclose(np.abs(np.sum(rule2[:, i3] * want[:, i3], axis=-1)), 1.0, atol=1e-5)
+    assert np.abs(local_rotvecs(rule2, slots, i2) - (x1 @ m2[:3] + m2[3])).max() > 0.05

@@ -49,6 +49,11 @@ class EvalContext:
         mean = self.retargeter.session.info.mean_local_array()
         return quat.identity((self.retargeter.session.info.slots.num_slots,)) if mean is None else mean
 
+    @property
+    def coupling(self):
+        """The model's fitted finger coupling (``moma_rt.fills.FingerCoupling``), or None."""
+        return self.retargeter.session.info.coupling()
+
     def say(self, text: str) -> None:
         if self.log is not None:
             self.log(text)

@@ -112,7 +112,7 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
                 "MoMa's input (heuristic fill)": rig.to_motion(
                     model_input_fill(poor_rig.slot_rotations(poor),
                                      np.broadcast_to(~poor_rig.present, (poor.num_frames, slots.num_slots)),
-                                     slots, mean_local, slots.index("hips")),
+                                     slots, mean_local, slots.index("hips"), ctx.coupling),
                     copy_hips(poor, poor_rig, rig), full.fps, full.name),
                 "MoMa": ctx.retargeter.retarget(poor, character, optimize=False, method="moma",
                                                 source_mapping=oracle).motion,

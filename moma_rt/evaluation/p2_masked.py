@@ -75,7 +75,8 @@ def run_p2(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None,
                          "Nearest-parent fill": _per_frame_nearest_parent(rot, observed, slots)}
                 if form == "per-frame":
                     fills["Temporal interpolation"] = temporal_fill(rot, masked, hips)
-                fills["MoMa's input (heuristic fill)"] = model_input_fill(rot, masked, slots, mean_local, hips)
+                fills["MoMa's input (heuristic fill)"] = model_input_fill(rot, masked, slots, mean_local, hips,
+                                                                          ctx.coupling)
                 fills["MoMa"] = served
                 if form == "whole-clip":
                     fills["MoMa (test-time mirroring)"] = predict_slot_rotations(

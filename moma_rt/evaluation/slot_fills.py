@@ -47,13 +47,13 @@ def mean_pose_fill(slot_rotations: np.ndarray, masked: np.ndarray, slots, mean_l
 
 
 def model_input_fill(slot_rotations: np.ndarray, masked: np.ndarray, slots, mean_local: np.ndarray | None,
-                     hips: int) -> np.ndarray:
+                     hips: int, coupling=None) -> np.ndarray:
     """What a contract-2 model receives for masked slots (``moma_rt.fills.heuristic_fill``: temporal
     interpolation, then between / nearest-parent / mean pose along the chain), heading handled as the
     runtime does. (T, S, 4), (T, S) bool -> (T, S, 4)"""
     yaw = features.heading(slot_rotations[:, hips])
     q = features.remove_heading(slot_rotations, yaw)
-    return features.add_heading(heuristic_fill(q, ~masked, slots, mean_local), yaw)
+    return features.add_heading(heuristic_fill(q, ~masked, slots, mean_local, coupling), yaw)
 
 
 def rest_pose_fill(slot_rotations: np.ndarray, masked: np.ndarray, slots) -> np.ndarray:

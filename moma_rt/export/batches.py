@@ -81,10 +81,11 @@ class Sampler:
 
     def __init__(self, ds: Dataset, window: int, masks: MaskConfig, held_out: bool = False,
                  group_weights: dict[str, float] | None = None, seed: int = 0, fill: bool = False,
-                 mean_local: np.ndarray | None = None):
+                 mean_local: np.ndarray | None = None, coupling=None):
         self.slots: SlotSet = ds.slots
         self.fill = fill
         self.mean_local = mean_local
+        self.coupling = coupling  # the fill's finger coupling (moma_rt.fills.FingerCoupling) or None
         self.window = window
         self.masks = masks
         self.rng = np.random.default_rng(seed)
@@ -167,7 +168,7 @@ class Sampler:
             # Rotations are compared where the clip has real data and the target has the slot.
             slot_w[b] = present & self.tables["present"][tgt]
         if self.fill:
-            rot = heuristic_fill(rot, mask, self.slots, self.mean_local).astype(np.float32)
+            rot = heuristic_fill(rot, mask, self.slots, self.mean_local, self.coupling).astype(np.float32)
         keep = slice(ctx, ctx + win)
         rot, truth = np.ascontiguousarray(rot[:, keep]), np.ascontiguousarray(truth[:, keep])
         mask = mask[:, keep].astype(np.float32)

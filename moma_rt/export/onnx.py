@@ -46,7 +46,7 @@ class ParityError(ModelError):
 
 def parity_windows(window: int, slots: SlotSet, count: int = 16, seed: int = 0,
                    data: Path | None = None, mean_local: np.ndarray | None = None,
-                   fill: bool = False) -> tuple[dict[str, np.ndarray], str]:
+                   fill: bool = False, coupling=None) -> tuple[dict[str, np.ndarray], str]:
     """Inputs for the parity check: real held-out windows when the data folder exists, else synthetic.
     ``fill``: unobserved tokens carry the heuristic fill (contract 2), as the runtime gives them.
 
@@ -58,7 +58,7 @@ def parity_windows(window: int, slots: SlotSet, count: int = 16, seed: int = 0,
         from .data import build_dataset
         ds = build_dataset(data or data_dir(), limit_per_group=3, log=lambda *_: None)
         if ds.held_out_clips():
-            b = Sampler(ds, window, MaskConfig(), True, None, seed, fill, mean_local).sample(count)
+            b = Sampler(ds, window, MaskConfig(), True, None, seed, fill, mean_local, coupling).sample(count)
             return {INPUT_ROTATIONS: b.rotations, INPUT_SOURCE_MASK: b.source_mask,
                     INPUT_TARGET_STATIC: b.target_static}, "real"
     q = rng.normal(size=(count, window, slots.num_slots, 4)).astype(np.float32)
@@ -107,11 +107,14 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, data: Path | None = 
     mean_local = None
     if residual:  # a checkpoint without one (made by hand) fills with the rest pose
         mean_local = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
+    coupling = ck.get("finger_coupling") if residual else None
     flops = flops_per_frame(model, slots)
     info = ModelInfo(CONTRACT_VERSION if residual else "1", slots, cfg.window, float(ck["config"].get("fps", 30.0)),
                      cfg.attention, bool(ck.get("keep_observed", True)), training,
-                     None if mean_local is None else tuple(map(tuple, mean_local.tolist())), flops)
-    feeds, kind = parity_windows(cfg.window, slots, data=data, mean_local=mean_local, fill=residual)
+                     None if mean_local is None else tuple(map(tuple, mean_local.tolist())), flops,
+                     coupling or None)
+    feeds, kind = parity_windows(cfg.window, slots, data=data, mean_local=mean_local, fill=residual,
+                                 coupling=info.coupling())
     example = tuple(torch.from_numpy(feeds[k][:2]) for k in INPUT_NAMES)
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.onnx"

@@ -26,7 +26,8 @@ import torch
 from .. import quat
 from ..paths import data_dir
 from ..slots import default_slots
-from ..fills import mean_local_rotations, served_as_fill, served_at_rest
+from ..fills import (coupling_from_json, coupling_to_json, fit_finger_coupling, mean_local_rotations,
+                     served_as_fill, served_at_rest, whole_fingers)
 from .batches import Batch, MaskConfig, Sampler
 from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
 from .model import MaskedPoseAutoencoder, ModelConfig
@@ -72,6 +73,10 @@ class TrainConfig:
     # A checkpoint whose weights start this run (same model configuration): a fine-tune. The optimizer,
     # step count and schedule start afresh; resuming a run folder still takes its own checkpoint first.
     init_from: str | None = None
+    # Fit the fill's finger coupling (``fills.fit_finger_coupling``) on the training clips and train on it.
+    # Off for the configurations the shipped weights were trained with (their fill had none); a fine-tune
+    # keeps the coupling of the checkpoint it starts from.
+    finger_coupling: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -226,6 +231,10 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
     # the model so the runtime fills the same way.
     train_clips = ds.train_clips()
     mean_local = mean_local_rotations([c.rotations for c in train_clips], [c.present for c in train_clips], slots)
+    coupling = None
+    if cfg.finger_coupling:
+        coupling = fit_finger_coupling([c.rotations for c in train_clips], [c.present for c in train_clips],
+                                       slots, mean_local)
     fill = cfg.model.residual
     if cfg.loss_on not in LOSS_ON:
         raise ValueError(f"loss_on must be one of {LOSS_ON}, not {cfg.loss_on!r}")
@@ -239,6 +248,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         model.load_state_dict(init["model"])
         # The fill must stay the one the starting weights learned on.
         mean_local = np.asarray(init["mean_local"], dtype=mean_local.dtype)
+        coupling = coupling_from_json(init["finger_coupling"], slots) if init.get("finger_coupling") else None
         # What the starting weights had behind them, so the final checkpoint states its whole training.
         lineage = {"path": str(cfg.init_from), "step": init["step"], "train_seconds": init.get("train_seconds"),
                    "validation": init.get("validation"), "init_from": init.get("init_from")}
@@ -246,7 +256,8 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     step, best, elapsed_before = 0, float("inf"), 0.0
     ckpt_path = out / "checkpoint.pt"
-    train_sampler = Sampler(ds, cfg.model.window, cfg.masks, False, cfg.group_weights, cfg.seed, fill, mean_local)
+    train_sampler = Sampler(ds, cfg.model.window, cfg.masks, False, cfg.group_weights, cfg.seed, fill, mean_local,
+                            coupling)
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
@@ -259,7 +270,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
         else:
             train_sampler.rng = np.random.default_rng(cfg.seed + step)
         log(f"resumed from step {step}")
-    val_sampler = Sampler(ds, cfg.model.window, cfg.masks, True, None, 12345, fill, mean_local)
+    val_sampler = Sampler(ds, cfg.model.window, cfg.masks, True, None, 12345, fill, mean_local, coupling)
     val_batches = [to_torch(val_sampler.sample(cfg.batch_size)) for _ in range(cfg.validation_batches)]
     log(f"model: {model.num_parameters()} parameters, attention {cfg.model.attention}, "
         f"d {cfg.model.d_model}, layers {cfg.model.layers}, window {cfg.model.window}")
@@ -284,6 +295,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
                 "config": cfg.to_dict(), "model_config": cfg.model.to_dict(), "slots": slots.to_json(),
                 "data_summary": summary, "split": ds.split.to_dict(), "best_validation": best,
                 "mean_local": mean_local.tolist(), "sampler_state": batches.state,
+                "finger_coupling": None if coupling is None else coupling_to_json(coupling, slots),
                 "validation": val, "train_seconds": budget_minutes() * 60.0, "init_from": lineage,
                 "wall_seconds": time.time() - start}
         tmp = path.with_suffix(".tmp")
@@ -434,6 +446,34 @@ def refresh_mean_local(checkpoint: Path, data: Path, log=print) -> np.ndarray:
     return mean_local
 
 
+def add_finger_coupling(checkpoint: Path, data: Path, log=print) -> dict:
+    """Fit the fill's finger coupling (``fills.fit_finger_coupling``) on the training clips of a checkpoint's
+    own split, with its own ``mean_local`` as the prior, and write the checkpoint back (atomically); the
+    weights are untouched. -> the coupling as stored (``fills.coupling_to_json``)
+
+    Like the mean pose, the coupling is a statistic of the training data the fill reads, not a weight; a
+    model trained without it gets it here (stop 29: the shipped weights, docs/model.md)."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    split = Split.from_dict(ck["split"]) if ck.get("split") else default_split()
+    slots = default_slots()
+    ds = build_dataset(data, float(ck.get("config", {}).get("fps", 30.0)), split, log=lambda *_: None)
+    clips = ds.train_clips()
+    mean_local = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
+    coupling = fit_finger_coupling([c.rotations for c in clips], [c.present for c in clips], slots, mean_local)
+    if not coupling:
+        raise ValueError(f"no training clip of {data} has two links of a finger: nothing to fit")
+    stored = coupling_to_json(coupling, slots)
+    fingers = [c.key for c in clips if whole_fingers(c.present, slots).any()]
+    ck["finger_coupling"] = stored
+    ck["finger_coupling_fitted"] = {"train_clips": fingers, "pairs": len(stored)}
+    tmp = checkpoint.with_name(f".{checkpoint.name}.tmp")
+    torch.save(ck, tmp)
+    os.replace(tmp, checkpoint)
+    log(f"fitted the finger coupling of {checkpoint}: {len(stored)} link pairs from {len(fingers)} training "
+        f"clips with fingers")
+    return stored
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="moma-train", description="Train the MoMa masked pose auto-encoder on the CPU.")
     p.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "models" / "train_config.json"),
@@ -445,16 +485,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--refresh-mean-local", metavar="CHECKPOINT", default=None,
                    help="no training: recompute CHECKPOINT's fill statistic (the training clips' mean local "
                         "rotations) under the current canonical frames and write it back")
+    p.add_argument("--fit-finger-coupling", metavar="CHECKPOINT", default=None,
+                   help="no training: fit CHECKPOINT's fill coupling between finger links on its training clips "
+                        "and write it back (weights untouched)")
     args = p.parse_args(argv)
     from ..errors import MomaError
-    if args.refresh_mean_local:
+    if args.refresh_mean_local or args.fit_finger_coupling:
         data = Path(args.data) if args.data else data_dir()
-        checkpoint = Path(args.refresh_mean_local)
+        checkpoint = Path(args.refresh_mean_local or args.fit_finger_coupling)
         if not data.is_dir() or not checkpoint.is_file():
             missing = data if not data.is_dir() else checkpoint
             print(f"moma-train: {missing} not found", file=sys.stderr)
             return 2
-        refresh_mean_local(checkpoint, data)
+        if args.refresh_mean_local:
+            refresh_mean_local(checkpoint, data)
+        if args.fit_finger_coupling:
+            try:
+                add_finger_coupling(checkpoint, data)
+            except ValueError as exc:
+                print(f"moma-train: {exc}", file=sys.stderr)
+                return 2
         return 0
     try:
         cfg = TrainConfig.load(args.config)

@@ -89,6 +89,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     yaw = features.heading(slot_rotations[:, hips])
     slots = session.info.slots
     mean_local = session.info.mean_local_array()
+    coupling = session.info.coupling()
     clip_fill = None
     if session.info.fills_input and observed.ndim == 2:
         # Per-frame gaps are interpolated across the whole clip (a window alone may not see both ends).
@@ -96,7 +97,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         # same numbers as the slot mask.
         given = features.remove_heading(slot_rotations, yaw).astype(np.float32)
         clip_fill = heuristic_fill(np.where(observed[..., None], given, 0.0).astype(np.float32), observed, slots,
-                                   mean_local).astype(np.float32)
+                                   mean_local, coupling).astype(np.float32)
         del given
     if gaps not in ("interpolate", "network"):
         raise ValueError(f"gaps must be 'interpolate' or 'network', not {gaps!r}")
@@ -135,7 +136,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             rot = clip_fill[lo:hi]
         elif session.info.fills_input:
             # Slots absent for the whole clip: the chain and mean-pose fill, frame by frame.
-            rot = heuristic_fill(rot, mask > 0, slots, mean_local).astype(np.float32)
+            rot = heuristic_fill(rot, mask > 0, slots, mean_local, coupling).astype(np.float32)
         win_rot, win_mask = rot[local], mask[local]
         n = len(starts)
         if mirror:
@@ -183,7 +184,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             for r in rest:
                 pred[:, r] = pred[:, slots.parents[r]]
             if leaves is not None:
-                pred = quat.normalize(chain_fill(pred, ~leaves, slots, mean_local))
+                pred = quat.normalize(chain_fill(pred, ~leaves, slots, mean_local, coupling))
         acc[sl] = features.add_heading(pred, yaw[sl])
     return acc
 
