@@ -68,6 +68,10 @@ def _info(args) -> int:
     print(f"{s.path}")
     print(f"contract {i.contract_version}, slots v{i.slots.version} ({i.slots.num_slots}), window {i.window}, "
           f"{i.fps:g} fps, attention {i.attention}, observed slots kept: {i.keep_observed}")
+    if i.fills_input:
+        coupling = i.finger_coupling or {}
+        print("fill: the training clips' mean pose; finger links "
+              + (f"coupled to the link above ({len(coupling)} link pairs)" if coupling else "take half the bend above"))
     t = i.training
     if t:
         d = t.get("data", {})

@@ -258,6 +258,7 @@ def test_info_prints_the_models_metadata(tiny_model, tiny_checkpoint, tmp_path, 
     step = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)["step"]
     assert step in (3, 4)
     assert f"trained {step} steps" in out and "non-commercial use only" in out
+    assert "finger links take half the bend above" in out  # the tiny run fits no coupling
     monkeypatch.setenv("MOMA_MODEL", str(tmp_path / "absent.onnx"))
     assert moma_rt_main(["info"]) == 1
     assert "model file not found" in capsys.readouterr().err

@@ -70,6 +70,9 @@ def test_checkout_finds_the_default_model(default_model, monkeypatch):
     start = s.info.training.get("init_from")
     assert isinstance(start, dict) and start["step"] > 0
     assert f"starting from {start['path']} ({start['step']} steps)" in proc.stdout
+    # Its fill carries the finger coupling (stop 29): ten whole fingers, three link pairs each.
+    assert len(s.info.coupling()) == 30
+    assert "finger links coupled to the link above (30 link pairs)" in proc.stdout
 
 
 def _copy_project(dest: Path) -> Path:
