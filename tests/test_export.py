@@ -377,6 +377,40 @@ def test_fit_finger_coupling_writes_the_training_clips_coupling_into_the_checkpo
     assert "finger_coupling" not in torch.load(ckpt, map_location="cpu", weights_only=False)
 
 
+def test_a_config_with_finger_coupling_trains_on_it_and_keeps_it_in_the_checkpoint(data, tmp_path):
+    """``finger_coupling: true``: the run fits the coupling on its training clips (with its mean pose) at the
+    start, its batches are filled with it, and the checkpoint keeps it for the export. Xbot's glTF clips
+    (whole fingers) and a Bandai clip stand for the data."""
+    from moma_rt.export.batches import Sampler
+    from moma_rt.export.train import TrainConfig, prepare_dataset, train
+    from moma_rt.fills import coupling_from_json, coupling_to_json, fit_finger_coupling
+
+    small = tmp_path / "data"
+    for rel in ("motions/bandai-1/data/dataset-1_walk_normal_001.bvh", "characters/mixamo/Xbot.glb"):
+        (small / rel).parent.mkdir(parents=True, exist_ok=True)
+        (small / rel).symlink_to(data / rel)
+    cfg = TrainConfig.load(TINY)
+    cfg.finger_coupling, cfg.max_steps, cfg.limit_per_group = True, 2, None
+    train(cfg, tmp_path / "run", small, log=lambda *_: None)
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    ds = prepare_dataset(cfg, small, tmp_path / "run" / "cache", lambda *_: None)
+    clips = ds.train_clips()
+    slots = default_slots()
+    want = fit_finger_coupling([c.rotations for c in clips], [c.present for c in clips], slots,
+                               np.asarray(ck["mean_local"]))
+    assert len(want) == 30 and ck["finger_coupling"] == coupling_to_json(want, slots)
+    # A sampler given it fills with it: the same seed draws the same windows and masks, and the inputs differ
+    # only on finger slots the masks hide.
+    mean = np.asarray(ck["mean_local"])
+    coupled = Sampler(ds, 8, cfg.masks, False, None, 3, True, mean,
+                      coupling_from_json(ck["finger_coupling"], slots)).sample(32)
+    plain = Sampler(ds, 8, cfg.masks, False, None, 3, True, mean).sample(32)
+    np.testing.assert_array_equal(coupled.source_mask, plain.source_mask)
+    moved = np.abs(coupled.rotations - plain.rotations).max(axis=-1) > 1e-4
+    fingers = np.array([k == "finger" for k in slots.kinds])
+    assert moved.any() and not moved[..., ~fingers].any() and not (moved & (coupled.source_mask > 0)).any()
+
+
 def test_export_carries_the_checkpoints_finger_coupling_into_the_metadata(tiny_run, tmp_path):
     import onnx
 
