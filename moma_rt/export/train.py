@@ -26,8 +26,8 @@ import torch
 from .. import quat
 from ..paths import data_dir
 from ..slots import default_slots
-from ..fills import (coupling_from_json, coupling_to_json, fit_finger_coupling, mean_local_rotations,
-                     served_as_fill, served_at_rest, whole_fingers)
+from ..fills import (FINGER_COUPLING_RIDGE, coupling_from_json, coupling_to_json, fit_finger_coupling,
+                     mean_local_rotations, served_as_fill, served_at_rest, whole_fingers)
 from .batches import Batch, MaskConfig, Sampler
 from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
 from .model import MaskedPoseAutoencoder, ModelConfig
@@ -465,7 +465,7 @@ def add_finger_coupling(checkpoint: Path, data: Path, log=print) -> dict:
     stored = coupling_to_json(coupling, slots)
     fingers = [c.key for c in clips if whole_fingers(c.present, slots).any()]
     ck["finger_coupling"] = stored
-    ck["finger_coupling_fitted"] = {"train_clips": fingers, "pairs": len(stored)}
+    ck["finger_coupling_fitted"] = {"train_clips": fingers, "pairs": len(stored), "ridge": FINGER_COUPLING_RIDGE}
     tmp = checkpoint.with_name(f".{checkpoint.name}.tmp")
     torch.save(ck, tmp)
     os.replace(tmp, checkpoint)
