@@ -165,7 +165,7 @@ def _rule2_prior(slots: SlotSet, s: int, a: int, mean_log: np.ndarray) -> np.nda
 
 
 def fit_finger_coupling(clips, present, slots: SlotSet, fallback_local: np.ndarray,
-                        ridge: float = FINGER_COUPLING_RIDGE) -> FingerCoupling:
+                        ridge: float = FINGER_COUPLING_RIDGE, mirrored: bool = True) -> FingerCoupling:
     """Fit, per finger link and each link above it on its finger, the linear relation between the upper
     link's bend and the lower one's (rotation vectors of local rotations, with an intercept), by ridge
     regression toward rule 2 of :func:`chain_fill` (the prior, so little data leaves the shipped rule).
@@ -177,16 +177,23 @@ def fit_finger_coupling(clips, present, slots: SlotSet, fallback_local: np.ndarr
         present: iterable of the slots each clip has, each (S,) bool.
         fallback_local: the mean local rotation per slot, rule 2's prior. (S, 4)
         ridge: penalty on the departure from the prior, per frame of data.
+        mirrored: each clip also mirrored left to right (``features.mirror_rotations``), so each hand's fit
+            sees the other's motion too, as training sees mirrored windows (stop 29: 4% lower error when
+            leaving each training clip out, at every ridge tried).
 
     Returns:
         ``{(slot, ancestor): (4, 3)}`` for every pair with data in some clip.
     """
+    from .features import mirror_rotations, mirror_slots
+
     mean_log = quat.to_rotvec(quat.standardize(np.asarray(fallback_local, dtype=np.float64)))
     xs: dict[tuple[int, int], list] = {}
     ys: dict[tuple[int, int], list] = {}
-    for rot, has in zip(clips, present):
-        rot = np.asarray(rot, dtype=np.float64)
-        has = np.asarray(has, dtype=bool)
+    sides = mirror_slots(slots)
+    views = ((np.asarray(r, dtype=np.float64), np.asarray(h, dtype=bool)) for r, h in zip(clips, present))
+    if mirrored:
+        views = (v for r, h in views for v in ((r, h), (mirror_rotations(r, sides), h[sides])))
+    for rot, has in views:
         # Only whole fingers: a rig with fewer links (a stylised robot's two-link finger) spreads one bend
         # over them differently (stop 29: fitted with those too, the coupling was worse than rule 2 on
         # Mixamo training clips).

@@ -453,7 +453,7 @@ def test_the_finger_coupling_is_exact_on_fingers_that_follow_a_linear_law():
     clips = [_coupled_hand(120, seed, *law) for seed in (1, 2)]
     present = [np.ones(S, dtype=bool)] * 2
     mean = quat.identity((S,))
-    coupling = fit_finger_coupling(clips, present, SLOTS, mean, ridge=0.0)
+    coupling = fit_finger_coupling(clips, present, SLOTS, mean, ridge=0.0, mirrored=False)
     assert {(idx("index2_l"), idx("index1_l")), (idx("index3_l"), idx("index1_l")),
             (idx("index3_l"), idx("index2_l"))} <= set(coupling)
     truth = _coupled_hand(30, 9, *law)
@@ -489,10 +489,32 @@ def test_the_coupling_is_fitted_on_whole_fingers_only():
     law = _finger_law()
     present = np.ones(S, dtype=bool)
     present[idx("index3_l")] = False
-    coupling = fit_finger_coupling([_coupled_hand(40, 1, *law)], [present], SLOTS, quat.identity((S,)), 0.0)
+    coupling = fit_finger_coupling([_coupled_hand(40, 1, *law)], [present], SLOTS, quat.identity((S,)), 0.0,
+                                   mirrored=False)
     assert not any(s in (idx("index2_l"), idx("index3_l")) for s, _ in coupling)
     assert (idx("middle2_l"), idx("middle1_l")) in coupling
     assert whole_fingers(present, SLOTS)[idx("middle3_l")] and not whole_fingers(present, SLOTS)[idx("index1_l")]
+
+
+def test_the_mirrored_fit_gives_one_hand_the_other_hands_law():
+    """With ``mirrored`` (the default) each clip also counts mirrored left to right: a rig whose right index
+    is missing still gives the right index a coupling, the left one's law mirrored, exact on a mirrored clip."""
+    from moma_rt.features import mirror_rotations, mirror_slots
+
+    law = _finger_law()
+    present = np.ones(S, dtype=bool)
+    present[[idx(f"index{k}_r") for k in (1, 2, 3)]] = False
+    clips = [_coupled_hand(120, seed, *law) for seed in (1, 2)]
+    coupling = fit_finger_coupling(clips, [present] * 2, SLOTS, quat.identity((S,)), ridge=0.0)
+    assert (idx("index2_r"), idx("index1_r")) in coupling
+    assert (idx("index2_r"), idx("index1_r")) not in fit_finger_coupling(clips, [present] * 2, SLOTS,
+                                                                         quat.identity((S,)), 0.0, mirrored=False)
+    truth = mirror_rotations(_coupled_hand(30, 9, *law), mirror_slots(SLOTS))  # the law on the right hand
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("index2_r"), idx("index3_r")]] = False
+    filled = chain_fill(truth, seen, SLOTS, quat.identity((S,)), coupling)
+    same_rotation(filled[:, idx("index2_r")], truth[:, idx("index2_r")], atol=1e-9)
+    same_rotation(filled[:, idx("index3_r")], truth[:, idx("index3_r")], atol=1e-9)
 
 
 def test_the_coupling_round_trips_through_json_and_refuses_bad_entries():
