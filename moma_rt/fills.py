@@ -250,7 +250,7 @@ def _coupled_local(out: np.ndarray, rows: np.ndarray, seen: np.ndarray, slots: S
 
 def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
                fallback_local: np.ndarray | None = None,
-               coupling: FingerCoupling | None = None) -> np.ndarray:
+               coupling: FingerCoupling | None = None, neighbour_fingers: bool = False) -> np.ndarray:
     """Slots not ``seen`` filled from their neighbours on the chain, parents first:
 
     1. between: the next link down the chain seen (``spine1`` missing, ``spine2`` seen) puts the slot half
@@ -263,7 +263,12 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
        is shrunk toward ``fallback_local`` (``FINGER_BEND_SHARE``), or, with ``coupling``, follows the
        fitted relation to the nearest seen link of its finger (:func:`fit_finger_coupling`);
     3. else between a seen slot further down the chain, at the slot's share of the links between;
-    4. else ``fallback_local`` relative to the parent (None: the rest pose, identity).
+    4. else ``fallback_local`` relative to the parent (None: the rest pose, identity);
+    5. with ``neighbour_fingers``, then a long finger none of whose links is seen, on a hand where another
+       long finger's first link is (a rig with a middle finger only, as the CMU skeleton), takes link by link
+       the bends of the nearest such finger (``NEIGHBOUR_FINGERS``; stop 29: 0.34x the mean pose's error on
+       the training clips with whole fingers, index, ring and pinky missing; docs/model.md). The runtime
+       applies it to what it serves, not to the network's input, which was trained without it.
 
     Rule 2 before rule 3 and both shares were chosen by the training loss on training windows
     (``docs/model.md``, "The fill of missing links").
@@ -273,6 +278,7 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
         seen: slots with data in every frame (observed, or temporally filled). (..., S) bool
         fallback_local: local rotation of a slot with nothing on its chain to go by. (S, 4) or None
         coupling: fitted finger coupling (:func:`fit_finger_coupling`), or None: rule 2 as written.
+        neighbour_fingers: apply rule 5.
 
     Returns:
         (..., T, S, 4) float64.
@@ -325,7 +331,40 @@ def chain_fill(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
             found |= seen[rows, d]
         has_data[rows, s] = copy | found
         out[rows, :, s] = filled
+    if neighbour_fingers:
+        _neighbour_fingers(out, seen, slots)
     return out.reshape(q.shape)
+
+
+# Rule 5 of chain_fill: the long fingers of a hand in their order; a finger the source has no link of takes
+# the bends of the nearest one it has (ties toward the middle finger, then the index side). The thumb moves
+# on its own and is neither a source nor a target.
+NEIGHBOUR_FINGERS = ("index", "middle", "ring", "pinky")
+
+
+def _neighbour_fingers(out: np.ndarray, seen: np.ndarray, slots: SlotSet) -> None:
+    """Rule 5 of :func:`chain_fill`, in place: in each row, a long finger none of whose links is seen, on a
+    hand where another long finger's first link is, takes link by link the local rotations of the nearest
+    such finger (already filled down its links). (N, T, S, 4), (N, S) bool"""
+    order = {f: i for i, f in enumerate(NEIGHBOUR_FINGERS)}
+    middle = order["middle"]
+    for side in ("l", "r"):
+        links = {f: [f"{f}{k}_{side}" for k in (1, 2, 3)] for f in NEIGHBOUR_FINGERS}
+        if not all(n in slots.names for f in links for n in links[f]):
+            continue
+        idx = {f: [slots.index(n) for n in links[f]] for f in links}
+        for target in NEIGHBOUR_FINGERS:
+            todo = ~seen[:, idx[target]].any(axis=1)
+            sources = sorted((f for f in NEIGHBOUR_FINGERS if f != target),
+                             key=lambda f: (abs(order[f] - order[target]), abs(order[f] - middle)))
+            for source in sources:
+                hit = np.flatnonzero(todo & seen[:, idx[source][0]])
+                if hit.size == 0:
+                    continue
+                for t, src in zip(idx[target], idx[source]):
+                    local = quat.mul(quat.conj(out[hit, :, slots.parents[src]]), out[hit, :, src])
+                    out[hit, :, t] = quat.mul(out[hit, :, slots.parents[t]], local)
+                todo[hit] = False
 
 
 LEAF_KINDS = ("finger", "face", "tail")

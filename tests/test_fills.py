@@ -528,3 +528,57 @@ def test_the_coupling_round_trips_through_json_and_refuses_bad_entries():
         coupling_from_json({"index9_l<index1_l": [[0.0] * 3] * 4}, SLOTS)
     with pytest.raises(ValueError, match="4 x 3"):
         coupling_from_json({"index2_l<index1_l": [[0.0] * 3] * 3}, SLOTS)
+
+
+# --------------------------------------------------------------------------------------------------------
+# rule 5: a long finger the source has no link of takes the nearest seen finger's bends
+
+def _local(rot, s):
+    return quat.mul(quat.conj(rot[..., SLOTS.parents[s], :]), rot[..., s, :])
+
+
+def test_a_hand_with_only_the_middle_finger_gives_its_bends_to_the_other_long_fingers():
+    """A CMU-like hand (thumb1 and middle1 only): index, ring and pinky take, link by link, the middle
+    finger's local rotations as filled (its links 2-3 from rule 2); the thumb's missing links stay rule 2's,
+    the other hand (no finger at all) stays at the mean pose."""
+    t = 6
+    rot = random_rotations((t, S), seed=5)
+    mean = random_rotations((S,), seed=6, scale=0.2)
+    seen = np.ones(S, dtype=bool)
+    for n in SLOTS.names:
+        if SLOTS.kinds[idx(n)] == "finger" and n not in ("thumb1_l", "middle1_l"):
+            seen[idx(n)] = False
+    out = chain_fill(rot, seen, SLOTS, mean, neighbour_fingers=True)
+    for f in ("index", "ring", "pinky"):
+        for k in (1, 2, 3):
+            same_rotation(_local(out, idx(f"{f}{k}_l")), _local(out, idx(f"middle{k}_l")))
+    # Without rule 5 (the default, the network's input) the index holds the mean pose.
+    assert quat.angle(quat.mul(quat.conj(_local(out, idx("index1_l"))), np.broadcast_to(mean[idx("index1_l")],
+                                                                                         (t, 4)))).min() > 1e-3
+    same_rotation(_local(chain_fill(rot, seen, SLOTS, mean), idx("index1_l")),
+                  np.broadcast_to(mean[idx("index1_l")], (t, 4)))
+    for f in ("thumb", "index", "middle", "ring", "pinky"):
+        same_rotation(_local(out, idx(f"{f}1_r")), np.broadcast_to(mean[idx(f"{f}1_r")], (t, 4)))
+    # The thumb is neither a source nor a target: its link 2 follows its own link 1 (rule 2), not the middle.
+    assert quat.angle(quat.mul(quat.conj(_local(out, idx("thumb2_l"))), _local(out, idx("middle2_l")))).min() > 1e-3
+
+
+def test_rule_five_takes_the_nearest_seen_finger_and_spares_a_finger_with_a_link_seen():
+    """Ring missing with middle and pinky seen: it takes the middle's (the tie goes toward the middle); pinky
+    missing with ring and index seen: the ring's; a finger whose link 2 is seen is left to rules 1-4."""
+    rot = random_rotations((4, S), seed=7)
+    seen = np.ones(S, dtype=bool)
+    seen[[idx(f"ring{k}_l") for k in (1, 2, 3)]] = False
+    out = chain_fill(rot, seen, SLOTS, neighbour_fingers=True)
+    for k in (1, 2, 3):
+        same_rotation(_local(out, idx(f"ring{k}_l")), _local(rot, idx(f"middle{k}_l")))
+    seen = np.ones(S, dtype=bool)
+    seen[[idx(f"pinky{k}_r") for k in (1, 2, 3)] + [idx(f"middle{k}_r") for k in (1, 2, 3)]] = False
+    out = chain_fill(rot, seen, SLOTS, neighbour_fingers=True)
+    for k in (1, 2, 3):
+        same_rotation(_local(out, idx(f"pinky{k}_r")), _local(rot, idx(f"ring{k}_r")))
+        same_rotation(_local(out, idx(f"middle{k}_r")), _local(rot, idx(f"index{k}_r")))  # index and ring tie: index
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("index1_l"), idx("index3_l")]] = False  # index2 seen: rule 1 puts index1 between hand and index2
+    out = chain_fill(rot, seen, SLOTS, neighbour_fingers=True)
+    assert quat.angle(quat.mul(quat.conj(_local(out, idx("index1_l"))), _local(rot, idx("middle1_l")))).min() > 1e-3

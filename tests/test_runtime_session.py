@@ -210,3 +210,32 @@ def test_the_served_finger_links_follow_the_models_finger_coupling(tiny_model, t
     want = chain_fill(rule2, present, slots, plain.info.mean_local_array())
     np.testing.assert_allclose(np.abs(np.sum(rule2[:, i3] * want[:, i3], axis=-1)), 1.0, atol=1e-5)
     assert np.abs(local_rotvecs(rule2, slots, i2) - (x1 @ m2[:3] + m2[3])).max() > 0.05
+
+
+def test_a_finger_the_source_lacks_is_served_with_its_neighbours_bends(tiny_model):
+    """A CMU-like source (thumb1 and middle1 of each hand, no other finger link): the served index, ring and
+    pinky take the served middle finger's local rotations link by link (rule 5 of the fill), while the
+    network's input keeps the mean pose there, as it was trained."""
+    from moma_rt.fills import heuristic_fill
+    from moma_rt.runtime.network import predict_slot_rotations
+
+    slots = default_slots()
+    s = ModelSession(tiny_model, threads=1)
+    rng = np.random.default_rng(1)
+    rot = quat.from_rotvec(rng.normal(scale=0.3, size=(10, slots.num_slots, 3)))
+    present = np.array([k != "finger" or n[:-2] in ("thumb1", "middle1") for n, k in zip(slots.names, slots.kinds)])
+    static = np.concatenate([slots.offsets, np.ones((slots.num_slots, 1))], axis=-1)
+    served = predict_slot_rotations(s, rot, present, static)
+
+    def local(q, name):
+        i = slots.index(name)
+        return quat.mul(quat.conj(q[:, slots.parents[i]]), q[:, i])
+
+    for side in "lr":
+        for f in ("index", "ring", "pinky"):
+            for k in (1, 2, 3):
+                d = np.abs(np.sum(local(served, f"{f}{k}_{side}") * local(served, f"middle{k}_{side}"), axis=-1))
+                np.testing.assert_allclose(d, 1.0, atol=1e-5)
+    given = heuristic_fill(rot, present, slots, s.info.mean_local_array(), s.info.coupling())
+    d = np.abs(np.sum(local(given, "index1_l") * s.info.mean_local_array()[slots.index("index1_l")], axis=-1))
+    np.testing.assert_allclose(d, 1.0, atol=1e-6)

@@ -184,7 +184,9 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             for r in rest:
                 pred[:, r] = pred[:, slots.parents[r]]
             if leaves is not None:
-                pred = quat.normalize(chain_fill(pred, ~leaves, slots, mean_local, coupling))
+                # Rule 5 (a finger the source lacks takes a neighbour's bends) only here: the network's input
+                # keeps the fill it was trained on.
+                pred = quat.normalize(chain_fill(pred, ~leaves, slots, mean_local, coupling, neighbour_fingers=True))
         acc[sl] = features.add_heading(pred, yaw[sl])
     return acc
 
