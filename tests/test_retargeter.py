@@ -562,12 +562,16 @@ def test_finger_links_the_source_lacks_get_the_mean_pose_not_the_network():
         np.testing.assert_allclose(quat.standardize(free[:, i]),
                                    quat.standardize(quat.mul(free[:, p], np.broadcast_to(mean_local[i], (t, 4)))),
                                    atol=1e-6)
-    # The right hand's unobserved links are the fill too (nothing observed on their chains: the mean pose).
-    for name in ("middle2_r", "thumb1_r"):
-        i = slots.index(name)
-        p = int(slots.parents[i])
-        np.testing.assert_allclose(quat.standardize(free[:, i]),
-                                   quat.standardize(quat.mul(free[:, p], np.broadcast_to(mean_local[i], (t, 4)))),
+    # The right hand's unobserved links are the fill too: the thumb (nothing on its chain) the mean pose; the
+    # other long fingers, since stop 29, the bends of the index, the one long finger the source has (rule 5).
+    i = slots.index("thumb1_r")
+    np.testing.assert_allclose(quat.standardize(free[:, i]),
+                               quat.standardize(quat.mul(free[:, slots.parents[i]],
+                                                         np.broadcast_to(mean_local[i], (t, 4)))), atol=1e-6)
+    for name in ("middle1_r", "middle2_r", "pinky3_r"):
+        i, j = slots.index(name), slots.index("index" + name[-3:])
+        np.testing.assert_allclose(quat.standardize(quat.mul(quat.conj(free[:, slots.parents[i]]), free[:, i])),
+                                   quat.standardize(quat.mul(quat.conj(free[:, slots.parents[j]]), free[:, j])),
                                    atol=1e-6)
     i = slots.index("index1_r")
     np.testing.assert_allclose(quat.standardize(out[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
