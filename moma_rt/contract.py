@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cached_property
 
 from .errors import ModelError
 from .slots import SlotSet
@@ -78,6 +79,11 @@ class ModelInfo:
 
     def coupling(self):
         """The fill's finger coupling keyed by slot indices (``moma_rt.fills.FingerCoupling``), or None."""
+        return self._coupling
+
+    @cached_property
+    def _coupling(self):
+        # Parsed once per model, not per clip (the runtime asks for it on every retarget).
         from .fills import coupling_from_json
 
         return None if not self.finger_coupling else coupling_from_json(self.finger_coupling, self.slots)

@@ -157,8 +157,9 @@ def local_rotvecs(rotations: np.ndarray, slots: SlotSet, s: int) -> np.ndarray:
 def _rule2_prior(slots: SlotSet, s: int, a: int, mean_log: np.ndarray) -> np.ndarray:
     """Rule 2 of :func:`chain_fill` on fingers, linearised in rotation vectors: each link down from ``a``
     takes FINGER_BEND_SHARE of its parent's bend and the rest of its mean. (4, 3)"""
+    above = finger_ancestors(slots, s)
     prior = np.vstack([np.eye(3), np.zeros((1, 3))])
-    for link in reversed([s] + finger_ancestors(slots, s)[:finger_ancestors(slots, s).index(a)]):
+    for link in reversed([s] + above[:above.index(a)]):
         prior = FINGER_BEND_SHARE * prior
         prior[3] += (1.0 - FINGER_BEND_SHARE) * mean_log[link]
     return prior

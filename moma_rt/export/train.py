@@ -416,6 +416,21 @@ def load_checkpoint(path: str | Path) -> tuple[MaskedPoseAutoencoder, dict]:
     return model, ck
 
 
+def _checkpoint_and_training_clips(checkpoint: Path, data: Path) -> tuple[dict, list]:
+    """A checkpoint and the training clips of its own split, read from ``data`` under today's frames."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    split = Split.from_dict(ck["split"]) if ck.get("split") else default_split()
+    ds = build_dataset(data, float(ck.get("config", {}).get("fps", 30.0)), split, log=lambda *_: None)
+    return ck, ds.train_clips()
+
+
+def _write_checkpoint(ck: dict, checkpoint: Path) -> None:
+    """Write ``ck`` back to ``checkpoint`` atomically (a temporary beside it, then a rename)."""
+    tmp = checkpoint.with_name(f".{checkpoint.name}.tmp")
+    torch.save(ck, tmp)
+    os.replace(tmp, checkpoint)
+
+
 def refresh_mean_local(checkpoint: Path, data: Path, log=print) -> np.ndarray:
     """Recompute a checkpoint's fill statistic, the training clips' mean local rotation per slot (``mean_local``),
     from ``data`` under the current canonicalisation, and write the checkpoint back (atomically). -> (S, 4)
@@ -424,11 +439,8 @@ def refresh_mean_local(checkpoint: Path, data: Path, log=print) -> np.ndarray:
     bones that end in an end site turned the head's mean by 10 degrees and the feet's by 8) leaves the stored
     one describing frames the runtime no longer builds. The training clips are those of the checkpoint's own
     split; the angle each slot's mean moved is logged and kept in ``mean_local_refreshed``."""
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    split = Split.from_dict(ck["split"]) if ck.get("split") else default_split()
+    ck, clips = _checkpoint_and_training_clips(checkpoint, data)
     slots = default_slots()
-    ds = build_dataset(data, float(ck.get("config", {}).get("fps", 30.0)), split, log=lambda *_: None)
-    clips = ds.train_clips()
     mean_local = mean_local_rotations([c.rotations for c in clips], [c.present for c in clips], slots)
     old = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
     moved = np.degrees(quat.angle(quat.mul(quat.conj(old), mean_local)))
@@ -438,9 +450,7 @@ def refresh_mean_local(checkpoint: Path, data: Path, log=print) -> np.ndarray:
     ck["mean_local_refreshed"] = {"train_clips": len(clips),
                                   "moved_degrees": {slots.names[s]: round(float(moved[s]), 3)
                                                     for s in np.flatnonzero(moved > 0.01)}}
-    tmp = checkpoint.with_name(f".{checkpoint.name}.tmp")
-    torch.save(ck, tmp)
-    os.replace(tmp, checkpoint)
+    _write_checkpoint(ck, checkpoint)
     log(f"refreshed mean_local of {checkpoint} from {len(clips)} training clips (largest move "
         f"{moved.max():.2f} degrees)")
     return mean_local
@@ -453,11 +463,8 @@ def add_finger_coupling(checkpoint: Path, data: Path, log=print) -> dict:
 
     Like the mean pose, the coupling is a statistic of the training data the fill reads, not a weight; a
     model trained without it gets it here (stop 29: the shipped weights, docs/model.md)."""
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    split = Split.from_dict(ck["split"]) if ck.get("split") else default_split()
+    ck, clips = _checkpoint_and_training_clips(checkpoint, data)
     slots = default_slots()
-    ds = build_dataset(data, float(ck.get("config", {}).get("fps", 30.0)), split, log=lambda *_: None)
-    clips = ds.train_clips()
     mean_local = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
     coupling = fit_finger_coupling([c.rotations for c in clips], [c.present for c in clips], slots, mean_local)
     if not coupling:
@@ -466,9 +473,7 @@ def add_finger_coupling(checkpoint: Path, data: Path, log=print) -> dict:
     fingers = [c.key for c in clips if whole_fingers(c.present, slots).any()]
     ck["finger_coupling"] = stored
     ck["finger_coupling_fitted"] = {"train_clips": fingers, "pairs": len(stored), "ridge": FINGER_COUPLING_RIDGE}
-    tmp = checkpoint.with_name(f".{checkpoint.name}.tmp")
-    torch.save(ck, tmp)
-    os.replace(tmp, checkpoint)
+    _write_checkpoint(ck, checkpoint)
     log(f"fitted the finger coupling of {checkpoint}: {len(stored)} link pairs from {len(fingers)} training "
         f"clips with fingers")
     return stored
