@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .canonical import CanonicalRig, canonical_rig
+from .canonical import CanonicalRig, canonical_rig, paired_rig
 from .character import Character
 from .motion import Motion
 from .skeleton import Skeleton
@@ -93,8 +93,12 @@ def retarget_copy(motion: Motion, target: Character | Skeleton | str | Path, *,
     same = same_rig(motion.skeleton, skeleton) and target_mapping is None and target_rig is None
     # On its own rig the clip comes back unchanged: same canonical pose, and unmapped joints copied.
     tgt = src if same else (target_rig or canonical_rig(skeleton, target_mapping))
+    # Rotations are copied in frames that agree on the slots both rigs have (a rig without spine1 measures
+    # its spine to the neck, and so does the target's); sizes still come from each rig's own T-pose.
+    src_pair = src if same else paired_rig(src, tgt.present)
+    tgt_pair = tgt if same else paired_rig(tgt, src.present)
     world = motion.fk()
-    rotations = src.slot_rotations(motion, world)
+    rotations = src_pair.slot_rotations(motion, world)
     hips = src.hips_positions(motion, world)
     ground = ground_offset(world[1], src.height)
     hips = scale_root_motion(hips - np.array([0.0, ground, 0.0]), src, tgt)
@@ -102,7 +106,7 @@ def retarget_copy(motion: Motion, target: Character | Skeleton | str | Path, *,
     if same:
         base = motion
         hips = hips + np.array([0.0, ground, 0.0])
-    out = tgt.to_motion(rotations, hips, motion.fps, motion.name, base)
+    out = tgt_pair.to_motion(rotations, hips, motion.fps, motion.name, base)
     if plant and not same and isinstance(target, Character):
         out = shifted(out, floor_shift(out, target, tgt.height))
     return out

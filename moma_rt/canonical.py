@@ -22,7 +22,7 @@ which is what copy retargeting and the network exchange. Going back: ``W_j(t) = 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -69,6 +69,9 @@ class CanonicalRig:
     follow_slot: np.ndarray
     rest_plausible: bool
     reference_source: str
+    # The clip frames the roll references came from (world rotations, positions), when they came from a
+    # motion: paired_rig rebuilds the rig from them.
+    reference_world: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @property
     def skeleton(self) -> Skeleton:
@@ -276,7 +279,7 @@ def _positions_from_world(sk: Skeleton, world: np.ndarray, root: np.ndarray, tra
 
 
 def canonical_rig(skeleton: Skeleton, mapping: SlotMapping | None = None, motion: Motion | None = None,
-                  overrides=None, deform_joints=None) -> CanonicalRig:
+                  overrides=None, deform_joints=None, shared_slots: np.ndarray | None = None) -> CanonicalRig:
     """Build the canonical T-pose of a rig.
 
     Args:
@@ -286,20 +289,55 @@ def canonical_rig(skeleton: Skeleton, mapping: SlotMapping | None = None, motion
             standing pose (then required for a good result; without it the rest pose is trusted).
         overrides: user mapping override, passed to :func:`map_skeleton` when ``mapping`` is None.
         deform_joints: the joints carrying skin weights (a Character's), passed on the same way.
+        shared_slots: the slots the other rig of a retargeting pair has, (S,) bool, or None. Each slot in it
+            then aims at, and takes its roll from, slots in it first (see :func:`paired_rig`).
     """
     mapping = mapping or map_skeleton(skeleton, overrides=overrides, deform_joints=deform_joints)
     if mapping.skeleton is not skeleton and mapping.skeleton.names != skeleton.names:
         raise MappingError("the mapping was made for another skeleton")
+    def reference_world():  # up to 400 frames of the clip; computed only for a rig not standing
+        step = max(1, motion.num_frames // 400)
+        return tuple(w[::step] for w in motion.fk())
+
+    return _build(skeleton, mapping, reference_world if motion is not None and motion.num_frames else None,
+                  shared_slots)
+
+
+def _build(skeleton: Skeleton, mapping: SlotMapping, world, shared_slots) -> CanonicalRig:
+    """canonical_rig's work. ``world``: None, the reference frames, or a function giving them."""
     builder = _Builder(skeleton, mapping)
     plausible = builder.rest_is_plausible()
     builder.standing = plausible
-    world = None
-    if not plausible and motion is not None and motion.num_frames:
-        step = max(1, motion.num_frames // 400)
-        wr, wp = motion.fk()
-        world = (wr[::step], wp[::step])
+    # After the standing check, which judges the rig's own frames.
+    builder.shared = None if shared_slots is None else np.asarray(shared_slots, dtype=bool)
+    world = None if plausible or world is None else (world() if callable(world) else world)
     c = builder.build(world)
-    return CanonicalRig(mapping, c, builder.follow_slot, plausible, "motion" if world is not None else "rest")
+    return CanonicalRig(mapping, c, builder.follow_slot, plausible, "motion" if world is not None else "rest", world)
+
+
+def paired_rig(rig: CanonicalRig, other_present: np.ndarray) -> CanonicalRig:
+    """``rig`` with frames made to agree with the other rig of a retargeting pair, for the slots both have.
+
+    A joint's frame aims at the first slot of its aim list that the rig has, and takes its roll from the
+    first reference it has. Two rigs with different slots can then measure the same joint against different
+    bones: a spine aims at spine1 on a full rig and at the neck on a rig without spine1 and spine2, a hand
+    takes its roll from index and pinky on one rig and from the elbow's hinge on a rig without fingers.
+    Copying that joint's rotation then tilts it by the angle between the two bones (constant, and on the
+    torso it moves everything above). Here every slot the other rig has too aims at, and takes its roll from,
+    slots the other rig has first, so both rigs give it the same frame (the same rotation on the same
+    character). Slots only this rig has keep their own frames: the network predicts them in those.
+
+    Args:
+        rig: one rig of the pair, as :func:`canonical_rig` built it.
+        other_present: the slots the other rig has. (S,) bool
+
+    Returns:
+        ``rig`` itself when the other rig has every slot it has (nothing to agree on), else a new rig.
+    """
+    shared = rig.present & np.asarray(other_present, dtype=bool)
+    if np.array_equal(shared, rig.present):
+        return rig
+    return _build(rig.skeleton, rig.mapping, rig.reference_world, shared)
 
 
 class _Builder:
@@ -315,6 +353,15 @@ class _Builder:
         self.facing = self._rest_facing()
         # Whether the rest pose is a standing pose, once known (canonical_rig sets it before build).
         self.standing: bool | None = None
+        # Slots the other rig of a pair has too (canonical_rig sets it), or None.
+        self.shared: np.ndarray | None = None
+
+    def _shared_first(self, s: int, items: list, slots_of) -> list:
+        """``items`` (aims or roll references of slot ``s``) with those whose slots the other rig has first."""
+        if self.shared is None or not self.shared[s]:
+            return items
+        both = [it for it in items if all(self.shared[a] for a in slots_of(it))]
+        return both + [it for it in items if not all(self.shared[a] for a in slots_of(it))]
 
     def _followers(self) -> np.ndarray:
         sk = self.sk
@@ -345,7 +392,7 @@ class _Builder:
     def aim(self, s: int) -> tuple[np.ndarray, np.ndarray] | None:
         """(rig rest bone direction, canonical direction) for slot ``s``, or None."""
         j = self.sj[s]
-        for a in self.slots.aims[s]:
+        for a in self._shared_first(s, list(self.slots.aims[s]), lambda a: (a,)):
             k = self.sj[a]
             if k >= 0:
                 d = self.p0[k] - self.p0[j]
@@ -385,7 +432,9 @@ class _Builder:
     def reference(self, s: int, world) -> tuple[np.ndarray, np.ndarray] | None:
         """(rig secondary in rest world coordinates, canonical secondary) for slot ``s``, or None."""
         j = self.sj[s]
-        for ref in self.slots.twists[s]:
+        refs = self._shared_first(s, list(self.slots.twists[s]),
+                                  lambda ref: ref[1:3] if ref[0] == "pair" else ref[1:4])
+        for ref in refs:
             if ref[0] == "pair":
                 ka, kb = self.sj[ref[1]], self.sj[ref[2]]
                 if ka < 0 or kb < 0:

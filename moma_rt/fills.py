@@ -412,6 +412,54 @@ def served_at_rest(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     return out
 
 
+# Spine links a source lacks between a spine and a neck it has: each of spine1, spine2 and the neck takes an
+# equal share of the turn from the spine to the neck (see served_between).
+SPINE_LINKS_BETWEEN = ("spine", ("spine1", "spine2"), "neck")
+
+
+def served_between(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
+    """Slots the runtime serves on the slerp from the observed spine to the observed neck, at equal shares of
+    the links (spine1 a third, spine2 two thirds of the way): spine1 and spine2 when the source has neither in
+    any frame but has the spine and the neck (P1's spine links; a rig with one spine joint between hips and
+    neck). In canonical rotations, so the two links bend as the template's straight spine would; the chain
+    fill there (spine1 copying the spine's local bend, then spine2 between it and the neck through the mean
+    pose) was worse on every training clip group, and on the robots (whose "spine" is a pelvis bent far from
+    the hips) hundreds of times copy's error (docs/model.md, stop 30). (..., S) bool -> (..., S) bool"""
+    seen = np.asarray(seen, dtype=bool)
+    out = np.zeros(seen.shape, dtype=bool)
+    below, links, above = SPINE_LINKS_BETWEEN
+    if not set((below, above) + links) <= set(slots.names):
+        return out
+    idx = [slots.index(n) for n in links]
+    both = seen[..., slots.index(below)] & seen[..., slots.index(above)] & ~seen[..., idx].any(axis=-1)
+    out[..., idx] = both[..., None]
+    return out
+
+
+def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet) -> np.ndarray:
+    """``rotations`` with the slots of :func:`served_between` on the spine-to-neck slerp at equal shares.
+
+    Args:
+        rotations: slot rotations. (..., T, S, 4)
+        seen: slots the source has, broadcastable to (..., T, S) along the last axis: (S,) or (..., 1, S).
+
+    Returns:
+        A new array (the input when no slot is served between). (..., T, S, 4)
+    """
+    mask = served_between(seen, slots)
+    if not mask.any():
+        return rotations
+    q = np.array(rotations, dtype=np.float64)
+    below, links, above = SPINE_LINKS_BETWEEN
+    b, a = slots.index(below), slots.index(above)
+    for k, name in enumerate(links, start=1):
+        i = slots.index(name)
+        where = np.broadcast_to(mask[..., i], q.shape[:-2])
+        q[..., i, :] = np.where(where[..., None], quat.slerp(q[..., b, :], q[..., a, :], k / (len(links) + 1)),
+                                q[..., i, :])
+    return q
+
+
 def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     """Slots the runtime serves as the heuristic fill, not the network's correction, when the source has them
     in no frame: :func:`unsupported_leaves`, every finger link, the head, the feet, the toes and toe ends,
@@ -440,7 +488,7 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
         both = ~(seen[..., spine1] | seen[..., spine2])
         out[..., spine1] |= both
         out[..., spine2] |= both
-    return out & ~served_at_rest(seen, slots)
+    return out & ~served_at_rest(seen, slots) & ~served_between(seen, slots)
 
 
 def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,

@@ -9,7 +9,7 @@ import pytest
 
 from moma_rt import load_character, load_motion, quat
 from moma_rt.baseline import retarget_copy
-from moma_rt.canonical import canonical_rig
+from moma_rt.canonical import canonical_rig, paired_rig
 from tests.conftest import real_path
 
 warnings.filterwarnings("ignore", category=UserWarning)
@@ -110,11 +110,12 @@ def test_copy_keeps_palm_roll_between_mixamo_rigs():
 
 
 def test_missing_slots_stay_at_rest_relative_to_parent():
-    # Bandai has no fingers: Xbot's fingers keep their canonical rest relative to the hand.
+    # Bandai has no fingers: Xbot's fingers keep their canonical rest relative to the hand (in the hand's
+    # frame paired with Bandai's, the one its rotation is copied in).
     motion = load_motion(real_path("motions", "bandai-1", "data", "dataset-1_bow_normal_001.bvh")).slice(0, 100)
     target = load_character(real_path("characters", "mixamo", "Xbot.glb"))
     out = retarget_copy(motion, target)
-    rig = canonical_rig(target.skeleton)
+    rig = paired_rig(canonical_rig(target.skeleton), canonical_rig(motion.skeleton, motion=motion).present)
     wr, _ = out.fk()
     hand = rig.mapping.joint_for("hand_l")
     finger = rig.mapping.joint_for("index2_l")

@@ -9,7 +9,7 @@ import pytest
 
 from moma_rt import Skeleton, load_character, load_motion, quat
 from moma_rt.baseline import retarget_copy
-from moma_rt.canonical import canonical_rig
+from moma_rt.canonical import canonical_rig, paired_rig
 from tests.conftest import real_path
 from tests.mapping_rigs import conventions
 
@@ -118,3 +118,69 @@ def test_remove_joints_with_end_sites_leaves_the_tips_of_removed_subtrees(mixamo
         np.testing.assert_allclose(tips[:, k] - twp[:, tipped.skeleton.names.index(name)],
                                    wp[:, mixamo.names.index(child)] - wp[:, mixamo.names.index(name)], atol=1e-9)
     np.testing.assert_allclose(tipped.rotations, plain.rotations)
+
+
+def _poorer(mixamo, gone):
+    """A random clip on the synthetic Mixamo rig, the same clip without the joints ``gone`` (their children
+    re-parented, as P1 makes them), and the poorer rig's mapping: the slots its joints had."""
+    from moma_rt import Motion
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    rng = np.random.default_rng(3)
+    rot = quat.normalize(np.tile(quat.identity(), (6, mixamo.num_joints, 1))
+                         + 0.2 * rng.normal(size=(6, mixamo.num_joints, 4)))
+    clip = Motion(mixamo, rot, np.tile([0.0, 1.0, 0.0], (6, 1)), 30.0)
+    poor = remove_joints(clip, list(gone), end_sites=True)
+    full_rig = canonical_rig(mixamo)
+    kept = [mixamo.names.index(n) for n in poor.skeleton.names]
+    oracle = SlotMapping(poor.skeleton, full_rig.slots, full_rig.mapping.joint_slots[kept].copy(),
+                         ("oracle",) * len(kept))
+    return clip, poor, oracle
+
+
+def _worst_world_angle(src, out) -> float:
+    """Largest world-rotation difference over the joints of ``src`` that ``out``'s rig has too, in degrees."""
+    a, b = src.fk()[0], out.fk()[0]
+    names = [n for n in src.skeleton.names if n in out.skeleton.names]
+    return max(float(np.degrees(quat.angle(quat.mul(quat.conj(a[:, src.skeleton.names.index(n)]),
+                                                     b[:, out.skeleton.names.index(n)])).max())) for n in names)
+
+
+GONE = {"spine links": ("mixamorig:Spine1", "mixamorig:Spine2"), "neck": ("mixamorig:Neck",),
+        "fingers": tuple(f"mixamorig:LeftHand{f}{i}" for f in ("Thumb", "Index", "Middle", "Ring", "Pinky")
+                         for i in (1, 2, 3, 4))}
+
+
+@pytest.mark.parametrize("pattern", sorted(GONE))
+def test_paired_frames_keep_every_joint_both_rigs_have_on_the_same_character(mixamo, pattern):
+    """A clip copied between a rig and the same rig without some joints, either way: every joint both have
+    keeps its world rotation exactly. Each rig's own frames aim the hips and spine at different bones when
+    spine links or the neck are missing, and tilt the torso."""
+    names = [n for n in GONE[pattern] if n in mixamo.names]
+    clip, poor, oracle = _poorer(mixamo, names)
+    assert _worst_world_angle(poor, retarget_copy(poor, mixamo, source_mapping=oracle)) < 1e-6
+    assert _worst_world_angle(clip, retarget_copy(clip, poor.skeleton, target_mapping=oracle)) < 1e-6
+    if pattern != "fingers":
+        own_src, own_tgt = canonical_rig(poor.skeleton, oracle), canonical_rig(mixamo)
+        unpaired = own_tgt.to_motion(own_src.slot_rotations(poor), own_src.hips_positions(poor), poor.fps)
+        assert _worst_world_angle(poor, unpaired) > 1.0
+
+
+def test_paired_rig_changes_only_the_frames_of_slots_both_rigs_have(mixamo):
+    """The rig itself when the other rig has every slot it has; else the slots only this rig has keep their
+    own frames (the network predicts them in those), and the shared ones aim at shared slots."""
+    _, poor, oracle = _poorer(mixamo, GONE["spine links"])
+    full, lean = canonical_rig(mixamo), canonical_rig(poor.skeleton, oracle)
+    assert paired_rig(lean, full.present) is lean
+    assert paired_rig(full, full.present) is full
+    paired = paired_rig(full, lean.present)
+    slots = full.slots
+    own = [full.mapping.joint_for(n) for n in ("spine1", "spine2")]
+    np.testing.assert_allclose(paired.canonical_rest[own], full.canonical_rest[own])
+    # The hips aim at the spine on both rigs now (at spine2 on the full rig's own): the lean rig's frame.
+    assert slots.aims[slots.index("hips")][0] == slots.index("spine2")
+    hips_full, hips_lean = full.mapping.joint_for("hips"), lean.mapping.joint_for("hips")
+    assert quat.angle(quat.mul(quat.conj(full.canonical_rest[hips_full]), paired.canonical_rest[hips_full])) > 0.05
+    np.testing.assert_allclose(quat.standardize(paired.canonical_rest[hips_full]),
+                               quat.standardize(lean.canonical_rest[hips_lean]), atol=1e-9)

@@ -279,6 +279,28 @@ def test_served_fill_loss_ignores_the_slots_the_runtime_serves_as_the_fill():
     torch.testing.assert_close(out[:, :, neck], out[:, :, slots.index("spine2")])
 
 
+def test_served_fill_serves_missing_spine_links_between_the_spine_and_neck():
+    """loss_on="served_fill" with spine1 and spine2 absent from the window (spine and neck observed): both are
+    served on the spine-to-neck slerp, as the runtime serves them (fills.served_between), whatever the
+    network outputs there."""
+    from moma_rt import quat
+    from moma_rt.export.train import served_output
+    from moma_rt.slots import default_slots
+    slots = default_slots()
+    sp, s1, s2, neck = (slots.index(n) for n in ("spine", "spine1", "spine2", "neck"))
+    q, _, _ = _inputs(b=2, w=6, s=62, seed=7)
+    mask = torch.ones(q.shape[:3])
+    mask[:, :, [s1, s2]] = 0.0
+    batch = {"rotations": q, "source_mask": mask}
+    p = q.clone()
+    p[:, :, [s1, s2]] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    out = served_output(p, batch, "served_fill").numpy()
+    for i, share in ((s1, 1 / 3), (s2, 2 / 3)):
+        want = quat.slerp(q[:, :, sp].numpy(), q[:, :, neck].numpy(), share)
+        np.testing.assert_allclose(quat.standardize(out[:, :, i]), quat.standardize(want), atol=1e-5)
+    np.testing.assert_array_equal(out[:, :, sp], q[:, :, sp].numpy())
+
+
 def test_a_fine_tune_starts_from_the_given_weights(tiny_run, data, tmp_path):
     """init_from: the run starts from another checkpoint's weights and fill; its step-0 validation is the
     starting model's, and a checkpoint of another model size is refused."""

@@ -366,25 +366,51 @@ def test_served_as_fill_adds_the_finger_links_under_a_seen_one():
     assert not out[slots.index("index1_l")] and not out[slots.index("hand_l")] and not out[slots.index("index3_r")]
 
 
-def test_served_as_fill_adds_spine1_and_spine2_only_when_both_are_missing():
-    """P1's spine links (spine1 and spine2 missing): both are served as the fill; spine1 missing alone (a
-    Bandai skeleton) changes nothing, and a seen spine2 is the source's."""
-    from moma_rt.fills import served_as_fill
+def test_spine1_and_spine2_both_missing_are_served_between_the_spine_and_neck():
+    """P1's spine links (spine1 and spine2 missing, spine and neck seen): both are served on the spine-to-neck
+    slerp (served_between), not as the chain fill; with the neck missing too they are the fill; spine1 or
+    spine2 missing alone (a Bandai skeleton) is neither, and a seen spine2 is the source's."""
+    from moma_rt.fills import served_as_fill, served_between
     from moma_rt.slots import default_slots
     slots = default_slots()
     body = np.array(slots.kinds) != "tail"
-    i1, i2 = slots.index("spine1"), slots.index("spine2")
+    i1, i2, neck = slots.index("spine1"), slots.index("spine2"), slots.index("neck")
     both = body.copy()
     both[[i1, i2]] = False
-    out = served_as_fill(both, slots)
-    assert out[i2] and out[i1]
-    assert list(np.flatnonzero(out & body)) == [i1, i2]
-    only1 = body.copy()
-    only1[i1] = False
-    assert not served_as_fill(only1, slots)[[i1, i2]].any()
-    only2 = body.copy()
-    only2[i2] = False
-    assert not served_as_fill(only2, slots)[[i1, i2]].any()
+    assert list(np.flatnonzero(served_between(both, slots))) == [i1, i2]
+    assert not (served_as_fill(both, slots) & body).any()
+    no_neck = both.copy()
+    no_neck[neck] = False
+    assert not served_between(no_neck, slots).any()
+    assert served_as_fill(no_neck, slots)[[i1, i2]].all()
+    for alone in (i1, i2):
+        one = body.copy()
+        one[alone] = False
+        assert not served_as_fill(one, slots)[[i1, i2]].any() and not served_between(one, slots).any()
+
+
+def test_spine_links_between_are_a_third_and_two_thirds_of_the_way_from_spine_to_neck():
+    """Exact on a batch of windows ((B, 1, S) masks, as training serves them) and on one clip ((S,)): rows
+    whose source has spine1 get nothing new, and no slot other than spine1 and spine2 changes."""
+    from moma_rt.fills import spine_links_between
+    rng = np.random.default_rng(7)
+    rot = quat.normalize(rng.normal(size=(3, 5, S, 4)))
+    seen = np.ones((3, 1, S), dtype=bool)
+    seen[[0, 2], 0, idx("spine1")] = seen[[0, 2], 0, idx("spine2")] = False
+    seen[1, 0, idx("spine2")] = False
+    out = spine_links_between(rot, seen, SLOTS)
+    spine, neck = rot[..., idx("spine"), :], rot[..., idx("neck"), :]
+    for name, share in (("spine1", 1 / 3), ("spine2", 2 / 3)):
+        want = quat.slerp(spine[[0, 2]], neck[[0, 2]], share)
+        np.testing.assert_allclose(quat.standardize(out[[0, 2], :, idx(name)]), quat.standardize(want), atol=1e-12)
+    others = np.ones(S, dtype=bool)
+    others[[idx("spine1"), idx("spine2")]] = False
+    np.testing.assert_array_equal(out[:, :, others], rot[:, :, others])
+    np.testing.assert_array_equal(out[1], rot[1])
+    np.testing.assert_allclose(spine_links_between(rot[0], seen[0, 0], SLOTS), out[0])
+    full = np.ones(S, dtype=bool)
+    one = rot[0]
+    assert spine_links_between(one, full, SLOTS) is one
 
 
 def test_served_as_fill_on_a_batch_is_row_by_row():

@@ -13,7 +13,7 @@ import pytest
 from moma_rt import (ClipNotFoundError, InvalidDataError, MappingError, MomaError, Motion, ParseError, Retargeter,
                      list_clips, load_character, load_motion, quat)
 from moma_rt.baseline import ground_offset
-from moma_rt.canonical import canonical_rig
+from moma_rt.canonical import canonical_rig, paired_rig
 from moma_rt.features import WindowPlan
 from moma_rt.runtime.network import predict_slot_rotations
 from moma_rt.slots import default_slots
@@ -64,10 +64,12 @@ def model_retargeter(request) -> Retargeter:
 
 
 def _slot_angles(src_motion, out_motion, slots_mask=None):
-    """Angle between source and output canonical slot rotations, per frame and compared slot. (T, K)"""
+    """Angle between source and output canonical slot rotations, per frame and compared slot, in the frames
+    observed slots are served in (paired between the two rigs: canonical.paired_rig). (T, K)"""
     src = canonical_rig(src_motion.skeleton, motion=src_motion)
     tgt = canonical_rig(out_motion.skeleton)
     both = src.present & tgt.present if slots_mask is None else slots_mask
+    src, tgt = paired_rig(src, tgt.present), paired_rig(tgt, src.present)
     a, b = src.slot_rotations(src_motion)[:, both], tgt.slot_rotations(out_motion)[:, both]
     return quat.angle(quat.mul(quat.conj(a), b))
 
@@ -139,6 +141,33 @@ def test_keep_observed_keeps_observed_slots_exactly(tiny, pair):
     free = tiny.retarget(motion, target, optimize=False, keep_observed=False)
     assert free.report["keep_observed"] is False
     assert _slot_angles(motion, free.motion).max() > 1e-2
+
+
+@pytest.mark.parametrize("gone", [("mixamorig:Spine1", "mixamorig:Spine2"), ("mixamorig:Neck",)])
+def test_a_joint_both_rigs_have_keeps_its_world_rotation_on_the_same_character(tiny, gone):
+    """Xbot's walk on Xbot's rig without spine links (or without its neck), retargeted onto the full rig and
+    back: every joint both rigs have turns in the world exactly as in the source (the frames of the slots
+    both have are paired: canonical.paired_rig). With each rig's own frames the hips turned 10.8 degrees off
+    without the spine links (aimed at the spine on one rig and at spine2 on the other)."""
+    from moma_rt import Character
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    full = _load("motion", XBOT, "walk").slice(0, 60)
+    xbot = _load("character", XBOT)
+    rig = canonical_rig(full.skeleton, motion=full)
+    poor = remove_joints(full, list(gone), end_sites=True)
+    kept = [full.skeleton.names.index(n) for n in poor.skeleton.names]
+    # The slots the joints had (a lone spine under the neck would otherwise be mapped as the chest).
+    oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
+    onto_full = tiny.retarget(poor, xbot, optimize=False, source_mapping=oracle).motion
+    onto_poor = tiny.retarget(full, Character(poor.skeleton, name="poor xbot"), optimize=False, mapping=oracle).motion
+    for src, out in ((poor, onto_full), (full, onto_poor)):
+        a, b = src.fk()[0], out.fk()[0]
+        names = [n for n in poor.skeleton.names if rig.mapping.joint_slots[full.skeleton.names.index(n)] >= 0]
+        worst = max(float(quat.angle(quat.mul(quat.conj(a[:, src.skeleton.names.index(n)]),
+                                              b[:, out.skeleton.names.index(n)])).max()) for n in names)
+        assert worst < 1e-6
 
 
 def test_120_fps_clip_comes_back_at_120_fps(tiny):
@@ -605,10 +634,11 @@ def test_toes_the_source_lacks_get_the_fill_not_the_network():
     np.testing.assert_allclose(quat.standardize(out[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
 
 
-def test_spine1_and_spine2_a_source_lacks_are_both_its_heuristic_fill():
-    """A source without spine1 and spine2 (P1's spine links): both are served as the chain fill between the
-    observed spine and neck, exactly the network's input there (fills.heuristic_fill), not the network's
-    correction; the observed spine, neck and head keep the source's rotations (fills.served_as_fill)."""
+def test_spine1_and_spine2_a_source_lacks_are_served_between_its_spine_and_neck():
+    """A source without spine1 and spine2 (P1's spine links): spine1 is served a third and spine2 two thirds
+    of the way on the slerp from the observed spine to the observed neck (fills.served_between), not the
+    network's correction nor the chain fill the network reads; the observed spine, neck and head keep the
+    source's rotations."""
     from moma_rt.fills import heuristic_fill
     slots = default_slots()
     t, s = 24, slots.num_slots
@@ -621,10 +651,13 @@ def test_spine1_and_spine2_a_source_lacks_are_both_its_heuristic_fill():
     served = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0)
     network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
     fill = heuristic_fill(rot, observed, slots, mean_local)
-    for name in ("spine1", "spine2"):
+    spine, neck = rot[:, slots.index("spine")], rot[:, slots.index("neck")]
+    for name, share in (("spine1", 1 / 3), ("spine2", 2 / 3)):
         i = slots.index(name)
-        np.testing.assert_allclose(quat.standardize(served[:, i]), quat.standardize(fill[:, i]), atol=1e-5)
+        np.testing.assert_allclose(quat.standardize(served[:, i]),
+                                   quat.standardize(quat.slerp(spine, neck, share)), atol=1e-5)
         assert np.min(quat.angle(quat.mul(quat.conj(network[:, i]), served[:, i]))) > 0.05, name
+        assert np.min(quat.angle(quat.mul(quat.conj(fill[:, i]), served[:, i]))) > 0.01, name
     for name in ("neck", "spine", "head"):
         i = slots.index(name)
         np.testing.assert_allclose(quat.standardize(served[:, i]), quat.standardize(rot[:, i]), atol=1e-5)

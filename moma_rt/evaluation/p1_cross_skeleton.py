@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from ..baseline import retarget_copy
-from ..canonical import CanonicalRig, canonical_rig
+from ..canonical import CanonicalRig, canonical_rig, paired_rig
 from ..errors import MomaError
 from ..motion import remove_joints
 from ..runtime import metrics
@@ -99,17 +99,20 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
             oracle = SlotMapping(poor.skeleton, slots, rig.mapping.joint_slots[kept].copy(),
                                  ("oracle: the full rig's slot",) * len(kept))
             poor_rig = canonical_rig(poor.skeleton, oracle, motion=poor)
+            # The fills' outputs go onto the full rig in frames paired with the poorer rig's, as the
+            # Retargeter and copy put them (canonical.paired_rig).
+            rig_out = paired_rig(rig, poor_rig.present)
             outputs = {
                 "Copy (missing at rest)": retarget_copy(poor, character, source_rig=poor_rig, target_rig=rig),
-                "Nearest-parent fill": rig.to_motion(
+                "Nearest-parent fill": rig_out.to_motion(
                     nearest_parent_fill(poor_rig.slot_rotations(poor), poor_rig.present, slots),
                     copy_hips(poor, poor_rig, rig), full.fps, full.name),
-                "Mean-pose fill": rig.to_motion(
+                "Mean-pose fill": rig_out.to_motion(
                     mean_pose_fill(poor_rig.slot_rotations(poor),
                                    np.broadcast_to(~poor_rig.present, (poor.num_frames, slots.num_slots)),
                                    slots, mean_local),
                     copy_hips(poor, poor_rig, rig), full.fps, full.name),
-                "MoMa's input (heuristic fill)": rig.to_motion(
+                "MoMa's input (heuristic fill)": rig_out.to_motion(
                     model_input_fill(poor_rig.slot_rotations(poor),
                                      np.broadcast_to(~poor_rig.present, (poor.num_frames, slots.num_slots)),
                                      slots, mean_local, slots.index("hips"), ctx.coupling),

@@ -27,7 +27,8 @@ from .. import quat
 from ..paths import data_dir
 from ..slots import default_slots
 from ..fills import (FINGER_COUPLING_RIDGE, coupling_from_json, coupling_to_json, fit_finger_coupling,
-                     mean_local_rotations, served_as_fill, served_at_rest, whole_fingers)
+                     mean_local_rotations, served_as_fill, served_at_rest, served_between,
+                     spine_links_between, whole_fingers)
 from .batches import Batch, MaskConfig, Sampler
 from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
 from .model import MaskedPoseAutoencoder, ModelConfig
@@ -127,8 +128,9 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
     ``gaps``: a slot observed in some frame of the window is served as its input (the heuristic fill's
     temporal interpolation) in every frame, as the runtime's default ``gaps="interpolate"`` serves it.
     ``fill``: the slots :func:`moma_rt.fills.served_as_fill` names for what the window observes are served
-    as their input too (the heuristic fill), and those of :func:`moma_rt.fills.served_at_rest` at rest
-    under their served parent, as the runtime serves them.
+    as their input too (the heuristic fill), those of :func:`moma_rt.fills.served_at_rest` at rest
+    under their served parent, and those of :func:`moma_rt.fills.served_between` between the spine and neck,
+    as the runtime serves them.
     """
     given = batch["source_mask"] > 0
     seen = given.any(dim=1, keepdim=True)  # (B, 1, S)
@@ -143,6 +145,13 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
         # parent (fills.served_at_rest).
         rest = torch.from_numpy(served_at_rest(seen.numpy(), slots)).unsqueeze(-1)
         out = torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
+        # Spine links it never has, between a spine and neck it has, on the slerp between them
+        # (fills.served_between); from the given rotations only, so no gradient is lost.
+        between = served_between(seen.numpy(), slots)
+        if between.any():
+            slerped = spine_links_between(batch["rotations"].detach().numpy(), seen.numpy(), slots)
+            out = torch.where(torch.from_numpy(between).unsqueeze(-1),
+                              torch.from_numpy(slerped).to(out.dtype), out)
     return out
 
 

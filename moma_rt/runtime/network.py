@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import features, quat
 from ..features import WindowPlan
-from ..fills import chain_fill, heuristic_fill, served_as_fill, served_at_rest
+from ..fills import chain_fill, heuristic_fill, served_as_fill, served_at_rest, spine_links_between
 from .session import ModelSession
 
 FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
@@ -40,7 +40,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
                            target_static: np.ndarray, *, keep_observed: bool = True, batch_size: int = 16,
                            hop: int | None = None, smooth_frames: float | None = None,
                            gaps: str = "interpolate", mirror: bool | None = None,
-                           fill_leaves: bool | None = None) -> np.ndarray:
+                           fill_leaves: bool | None = None, served_rotations: np.ndarray | None = None) -> np.ndarray:
     """Canonical per-slot rotations of the target for every frame.
 
     Args:
@@ -58,13 +58,17 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             un-mirrored prediction with the direct one (None: ``MIRROR``).
         fill_leaves: with ``keep_observed``, finger, face and tail slots of a group the source observes
             nowhere, and the other slots of ``fills.served_as_fill`` it never observes (finger links, head,
-            feet, toes, spine1 and spine2 when both are missing), are served as the heuristic fill around their
-            served neighbours, and a neck it never observes (between an observed spine2 and head) at rest
-            under its served parent (``fills.served_at_rest``) (None: ``FILL_UNSUPPORTED_LEAVES``).
+            feet, toes), are served as the heuristic fill around their served neighbours; spine1 and spine2
+            it never observes, between a spine and neck it does, on the slerp between those at equal shares
+            (``fills.served_between``); and a neck it never observes (between an observed spine2 and head) at
+            rest under its served parent (``fills.served_at_rest``) (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
             observed slots are put back (0: none; None: ``SMOOTH_FRAMES``).
+        served_rotations: with ``keep_observed``, what observed slots are served as, when not their input
+            rotation: the source measured in frames paired with the target's (``canonical.paired_rig``),
+            while the network reads it in its own frames, as it was trained. (T, S, 4), or None.
 
     Returns:
         (T, S, 4) float64 unit quaternions, heading restored.
@@ -83,7 +87,9 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             observed = observed[frames]
         return predict_slot_rotations(session, held, observed, target_static, keep_observed=keep_observed,
                                       batch_size=batch_size, hop=hop, smooth_frames=smooth_frames, gaps=gaps,
-                                      mirror=mirror, fill_leaves=fill_leaves)[:t]
+                                      mirror=mirror, fill_leaves=fill_leaves,
+                                      served_rotations=None if served_rotations is None
+                                      else served_rotations[frames])[:t]
     # The heading per frame is small (T, 4); the heading-free inputs are made per batch of windows, so no
     # clip-long copy of the inputs exists besides the caller's. Same values as features.network_input.
     yaw = features.heading(slot_rotations[:, hips])
@@ -106,10 +112,11 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     if keep_observed and gaps == "interpolate" and clip_fill is not None:
         served_as_input = observed | observed.any(axis=0)[None]
     fill_leaves = FILL_UNSUPPORTED_LEAVES if fill_leaves is None else bool(fill_leaves)
-    leaves = None
+    leaves = between_seen = None
     rest = np.zeros(0, dtype=np.int64)
     if fill_leaves and keep_observed and session.info.fills_input:
         seen_anywhere = observed if observed.ndim == 1 else observed.any(axis=0)
+        between_seen = seen_anywhere
         rest = np.flatnonzero(served_at_rest(seen_anywhere, slots))  # parents come first in the slot order
         leaves = served_as_fill(seen_anywhere, slots)
         leaves = leaves if leaves.any() else None
@@ -175,7 +182,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         else:
             pred = quat.normalize(acc[sl])
         if keep_observed:
-            given = features.remove_heading(slot_rotations[sl], yaw[sl])
+            given = features.remove_heading((slot_rotations if served_rotations is None else served_rotations)[sl],
+                                            yaw[sl])
             keep = np.broadcast_to(observed if observed.ndim == 1 else observed[sl], given.shape[:2])
             pred[keep] = given[keep]
             if served_as_input is not observed:
@@ -183,6 +191,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
                 pred[gap] = clip_fill[sl][gap]
             for r in rest:
                 pred[:, r] = pred[:, slots.parents[r]]
+            if between_seen is not None:
+                pred = spine_links_between(pred, between_seen, slots)
             if leaves is not None:
                 # Rule 5 (a finger the source lacks takes a neighbour's bends) only here: the network's input
                 # keeps the fill it was trained on.

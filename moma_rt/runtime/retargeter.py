@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..baseline import floor_shift, ground_offset, retarget_copy, same_rig, scale_root_motion, shifted
-from ..canonical import CanonicalRig, canonical_rig
+from ..canonical import CanonicalRig, canonical_rig, paired_rig
 from ..character import Character
 from ..errors import MappingError, ModelError, MomaError
 from ..features import target_static
@@ -119,6 +119,7 @@ class Retargeter:
         self._collision_models: dict = {}
         self._target_file: tuple | None = None  # ((path, mtime, size), Character) of the last target file
         self._target_rig: tuple | None = None  # (Character, CanonicalRig) of the last target
+        self._paired_target: tuple | None = None  # (target rig, source slots, paired rig) of the last pair
 
     @property
     def session(self) -> ModelSession:
@@ -225,11 +226,18 @@ class Retargeter:
         at_rate = motion.resample(session.fps)
         world = at_rate.fk()
         rotations = src.slot_rotations(at_rate, world)
+        # The network reads the source in its own frames, as it was trained; observed slots are served in
+        # frames paired with the target's, so a joint both rigs have keeps its world rotation on the same
+        # character (canonical.paired_rig). The network's slots keep the target's own frames.
+        src_served = paired_rig(src, tgt.present) if keep else src
+        tgt_served = self._target_paired_with(tgt, src.present) if keep else tgt
+        served = None if src_served is src else src_served.slot_rotations(at_rate, world)
         times["features"] = time.perf_counter() - t
         t = time.perf_counter()
         pred = predict_slot_rotations(session, rotations, src.present, target_static(tgt),
-                                      keep_observed=keep, batch_size=self.batch_size, mirror=mirror)
-        del rotations
+                                      keep_observed=keep, batch_size=self.batch_size, mirror=mirror,
+                                      served_rotations=served)
+        del rotations, served
         times["network"] = time.perf_counter() - t
         t = time.perf_counter()
         # A relabelled rate (a file's 1/30 s stored as 0.0333333) keeps the frames one to one.
@@ -242,12 +250,12 @@ class Retargeter:
             pred = interpolate_frames(pred, np.minimum(src_times, pred.shape[0] - 1), rotations=True)
             if keep:
                 # Observed slots are the source's own rotations at its own rate, not resampled twice.
-                pred[:, src.present] = src.slot_rotations(motion, full_world)[:, src.present]
+                pred[:, src.present] = src_served.slot_rotations(motion, full_world)[:, src.present]
         hips = src.hips_positions(motion, full_world)
         ground = ground_offset(full_world[1], src.height)
         hips = scale_root_motion(hips - np.array([0.0, ground, 0.0]), src, tgt)
         del full_world
-        out = _to_motion_in_blocks(tgt, pred, hips, motion.fps, motion.name)
+        out = _to_motion_in_blocks(tgt_served, pred, hips, motion.fps, motion.name)
         times["to_target"] = time.perf_counter() - t
         return out, times, keep
 
@@ -271,6 +279,13 @@ class Retargeter:
             deform = character if character.has_mesh else None  # skinned joints win over control chains
             self._target_rig = (character, canonical_rig(character.skeleton, deform_joints=deform))
         return self._target_rig[1]
+
+    def _target_paired_with(self, tgt: CanonicalRig, source_present: np.ndarray) -> CanonicalRig:
+        """``paired_rig(tgt, source_present)``, built once for a batch of clips from rigs with the same slots."""
+        key = source_present.tobytes()
+        if self._paired_target is None or self._paired_target[0] is not tgt or self._paired_target[1] != key:
+            self._paired_target = (tgt, key, paired_rig(tgt, source_present))
+        return self._paired_target[2]
 
     def collision_model(self, character: Character, rig: CanonicalRig):
         """The character's collision model, built once and reused for every clip onto it.
