@@ -417,14 +417,24 @@ def served_at_rest(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
 SPINE_LINKS_BETWEEN = ("spine", ("spine1", "spine2"), "neck")
 
 
-def served_between(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
+def served_between(seen: np.ndarray, slots: SlotSet, target_present: np.ndarray | None = None) -> np.ndarray:
     """Slots the runtime serves on the slerp from the observed spine to the observed neck, at equal shares of
     the links (spine1 a third, spine2 two thirds of the way): spine1 and spine2 when the source has neither in
-    any frame but has the spine and the neck (P1's spine links; a rig with one spine joint between hips and
-    neck). In canonical rotations, so the two links bend as the template's straight spine would; the chain
-    fill there (spine1 copying the spine's local bend, then spine2 between it and the neck through the mean
-    pose) was worse on every training clip group, and on the robots (whose "spine" is a pelvis bent far from
-    the hips) hundreds of times copy's error (docs/model.md, stop 30). (..., S) bool -> (..., S) bool"""
+    any frame but has the spine and the neck (P1's spine links; a rig with one spine joint), and the target
+    has both. In canonical rotations, so the two links bend as the template's straight spine would. The
+    chain fill there (spine1 copying the spine's local bend, then spine2 between it and the neck through the
+    mean pose) was worse on every training clip group, and on the robots (whose "spine" is a pelvis bent far
+    from the hips) hundreds of times copy's error (docs/model.md, stop 30). A target with one of the two
+    links keeps the chain fill, which puts it between the spine and neck through the mean pose (slightly
+    better there on whole-clip masks of training clips).
+
+    Args:
+        seen: slots the source has. (..., S) bool
+        target_present: slots the target has, shaped like ``seen``; None: every slot.
+
+    Returns:
+        (..., S) bool
+    """
     seen = np.asarray(seen, dtype=bool)
     out = np.zeros(seen.shape, dtype=bool)
     below, links, above = SPINE_LINKS_BETWEEN
@@ -432,21 +442,25 @@ def served_between(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
         return out
     idx = [slots.index(n) for n in links]
     both = seen[..., slots.index(below)] & seen[..., slots.index(above)] & ~seen[..., idx].any(axis=-1)
+    if target_present is not None:
+        both = both & np.asarray(target_present, dtype=bool)[..., idx].all(axis=-1)
     out[..., idx] = both[..., None]
     return out
 
 
-def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet) -> np.ndarray:
+def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
+                        target_present: np.ndarray | None = None) -> np.ndarray:
     """``rotations`` with the slots of :func:`served_between` on the spine-to-neck slerp at equal shares.
 
     Args:
         rotations: slot rotations. (..., T, S, 4)
         seen: slots the source has, broadcastable to (..., T, S) along the last axis: (S,) or (..., 1, S).
+        target_present: slots the target has, shaped like ``seen``; None: every slot.
 
     Returns:
         A new array (the input when no slot is served between). (..., T, S, 4)
     """
-    mask = served_between(seen, slots)
+    mask = served_between(seen, slots, target_present)
     if not mask.any():
         return rotations
     q = np.array(rotations, dtype=np.float64)
@@ -460,7 +474,7 @@ def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet)
     return q
 
 
-def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
+def served_as_fill(seen: np.ndarray, slots: SlotSet, target_present: np.ndarray | None = None) -> np.ndarray:
     """Slots the runtime serves as the heuristic fill, not the network's correction, when the source has them
     in no frame: :func:`unsupported_leaves`, every finger link, the head, the feet, the toes and toe ends,
     and ``spine1`` and ``spine2`` when both are missing. The network's corrections of these were worse than the
@@ -478,7 +492,9 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
       mean; whole-clip Table 4 on 57 training clips within 0.2%). A missing spine1 alone stays the
       network's: its correction is what makes MoMa better than its input on the distal links.
 
-    (..., S) bool -> (..., S) bool"""
+    Since stop 30 spine1 and spine2 between a seen spine and neck, on a target with both, are
+    :func:`served_between` instead; ``target_present`` (slots the target has, shaped like ``seen``; None:
+    every slot) says which. (..., S) bool -> (..., S) bool"""
     seen = np.asarray(seen, dtype=bool)
     listed = np.array([k == "finger" or n.startswith("toe") or n in FILL_WHEN_ABSENT
                        for n, k in zip(slots.names, slots.kinds)])
@@ -488,7 +504,7 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
         both = ~(seen[..., spine1] | seen[..., spine2])
         out[..., spine1] |= both
         out[..., spine2] |= both
-    return out & ~served_at_rest(seen, slots) & ~served_between(seen, slots)
+    return out & ~served_at_rest(seen, slots) & ~served_between(seen, slots, target_present)
 
 
 def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,

@@ -411,6 +411,17 @@ def test_spine_links_between_are_a_third_and_two_thirds_of_the_way_from_spine_to
     full = np.ones(S, dtype=bool)
     one = rot[0]
     assert spine_links_between(one, full, SLOTS) is one
+    # A target without spine1 (a Bandai rig) keeps the chain fill for its one link: nothing served between,
+    # and served_as_fill names spine2 again.
+    from moma_rt.fills import served_as_fill, served_between
+    target = np.ones(S, dtype=bool)
+    target[idx("spine1")] = False
+    assert spine_links_between(one, seen[0, 0], SLOTS, target) is one
+    assert not served_between(seen[0, 0], SLOTS, target).any()
+    assert served_as_fill(seen[0, 0], SLOTS, target)[idx("spine2")]
+    assert not served_as_fill(seen[0, 0], SLOTS)[idx("spine2")]
+    batch_target = np.broadcast_to(target, seen.shape)
+    np.testing.assert_array_equal(spine_links_between(rot, seen, SLOTS, batch_target), rot)
 
 
 def test_served_as_fill_on_a_batch_is_row_by_row():

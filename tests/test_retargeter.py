@@ -648,8 +648,10 @@ def test_spine1_and_spine2_a_source_lacks_are_served_between_its_spine_and_neck(
     observed = np.ones(s, dtype=bool)
     observed[[slots.index("spine1"), slots.index("spine2")]] = False
     model = _TurningModel(16, 0.5, mean_local)
-    served = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0)
-    network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
+    static = np.zeros((s, 4))
+    static[:, 3] = 1.0  # a target with every slot: the links at a third and two thirds
+    served = predict_slot_rotations(model, rot, observed, static, smooth_frames=0)
+    network = predict_slot_rotations(model, rot, observed, static, smooth_frames=0, fill_leaves=False)
     fill = heuristic_fill(rot, observed, slots, mean_local)
     spine, neck = rot[:, slots.index("spine")], rot[:, slots.index("neck")]
     for name, share in (("spine1", 1 / 3), ("spine2", 2 / 3)):
@@ -661,6 +663,11 @@ def test_spine1_and_spine2_a_source_lacks_are_served_between_its_spine_and_neck(
     for name in ("neck", "spine", "head"):
         i = slots.index(name)
         np.testing.assert_allclose(quat.standardize(served[:, i]), quat.standardize(rot[:, i]), atol=1e-5)
+    # A target without spine1 keeps the chain fill for its spine2.
+    static[slots.index("spine1"), 3] = 0.0
+    lean = predict_slot_rotations(model, rot, observed, static, smooth_frames=0)
+    i = slots.index("spine2")
+    np.testing.assert_allclose(quat.standardize(lean[:, i]), quat.standardize(fill[:, i]), atol=1e-5)
 
 
 def test_a_neck_the_source_never_has_is_served_at_rest_under_its_served_parent():

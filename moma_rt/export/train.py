@@ -138,7 +138,9 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
         given = given | seen
     if fill:
         slots = default_slots()
-        given = given | torch.from_numpy(served_as_fill(seen.numpy(), slots))
+        target = batch.get("target_static")
+        target = None if target is None else (target[..., 3] > 0).unsqueeze(1).numpy()  # (B, 1, S)
+        given = given | torch.from_numpy(served_as_fill(seen.numpy(), slots, target))
     out = torch.where(given.unsqueeze(-1), batch["rotations"], pred)
     if fill:
         # A neck the window never has (between a spine2 and head it has) is served at rest under its served
@@ -147,9 +149,9 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
         out = torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
         # Spine links it never has, between a spine and neck it has, on the slerp between them
         # (fills.served_between); from the given rotations only, so no gradient is lost.
-        between = served_between(seen.numpy(), slots)
+        between = served_between(seen.numpy(), slots, target)
         if between.any():
-            slerped = spine_links_between(batch["rotations"].detach().numpy(), seen.numpy(), slots)
+            slerped = spine_links_between(batch["rotations"].detach().numpy(), seen.numpy(), slots, target)
             out = torch.where(torch.from_numpy(between).unsqueeze(-1),
                               torch.from_numpy(slerped).to(out.dtype), out)
     return out

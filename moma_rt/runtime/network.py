@@ -113,12 +113,13 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         served_as_input = observed | observed.any(axis=0)[None]
     fill_leaves = FILL_UNSUPPORTED_LEAVES if fill_leaves is None else bool(fill_leaves)
     leaves = between_seen = None
+    target_has = np.asarray(target_static)[:, 3] > 0
     rest = np.zeros(0, dtype=np.int64)
     if fill_leaves and keep_observed and session.info.fills_input:
         seen_anywhere = observed if observed.ndim == 1 else observed.any(axis=0)
         between_seen = seen_anywhere
         rest = np.flatnonzero(served_at_rest(seen_anywhere, slots))  # parents come first in the slot order
-        leaves = served_as_fill(seen_anywhere, slots)
+        leaves = served_as_fill(seen_anywhere, slots, target_has)
         leaves = leaves if leaves.any() else None
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length
@@ -192,7 +193,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             for r in rest:
                 pred[:, r] = pred[:, slots.parents[r]]
             if between_seen is not None:
-                pred = spine_links_between(pred, between_seen, slots)
+                pred = spine_links_between(pred, between_seen, slots, target_has)
             if leaves is not None:
                 # Rule 5 (a finger the source lacks takes a neighbour's bends) only here: the network's input
                 # keeps the fill it was trained on.
