@@ -340,6 +340,17 @@ def paired_rig(rig: CanonicalRig, other_present: np.ndarray) -> CanonicalRig:
     return _build(rig.skeleton, rig.mapping, rig.reference_world, shared)
 
 
+def frame_turns(paired: CanonicalRig, own: CanonicalRig) -> np.ndarray:
+    """Per slot, the turn of a paired rig's frame against the rig's own frame, ``C'_j C_j^-1`` (identity for
+    slots the rig lacks and for frames pairing left alone): a rotation measured in the paired frame, times
+    this, is the same world rotation measured in the rig's own frame. (S, 4)"""
+    sj = own.mapping.slot_joints
+    out = np.tile(quat.identity(), (own.slots.num_slots, 1))
+    has = sj >= 0
+    out[has] = quat.mul(paired.canonical_rest[sj[has]], quat.conj(own.canonical_rest[sj[has]]))
+    return quat.normalize(out)
+
+
 class _Builder:
     def __init__(self, skeleton: Skeleton, mapping: SlotMapping):
         self.sk = skeleton

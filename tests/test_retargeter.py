@@ -170,6 +170,37 @@ def test_a_joint_both_rigs_have_keeps_its_world_rotation_on_the_same_character(t
         assert worst < 1e-6
 
 
+def test_the_network_reads_a_poorer_source_in_the_target_rigs_own_frames(tiny, monkeypatch):
+    """Without spine1 a rig's spine frame aims at spine2; the network was trained on full rigs, whose spine
+    aims at spine1. So it is given the source's rotations turned by the target's paired frame against its
+    own (canonical.frame_turns), and a source with the target's slots exactly as measured."""
+    import moma_rt.runtime.network as network
+    from moma_rt.canonical import frame_turns
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    seen = []
+    real = network.predict_slot_rotations
+    monkeypatch.setattr(network, "predict_slot_rotations",
+                        lambda session, rot, *a, **k: seen.append(rot) or real(session, rot, *a, **k))
+    full = _load("motion", XBOT, "walk").slice(0, 40)
+    xbot = _load("character", XBOT)
+    rig = canonical_rig(full.skeleton, motion=full)
+    poor = remove_joints(full, ["mixamorig:Spine1"], end_sites=True)
+    kept = [full.skeleton.names.index(n) for n in poor.skeleton.names]
+    oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
+    poor_rig = canonical_rig(poor.skeleton, oracle, motion=poor)
+    tgt = canonical_rig(xbot.skeleton, deform_joints=xbot)
+    turns = frame_turns(paired_rig(tgt, poor_rig.present), tgt)
+    spine = rig.slots.index("spine")
+    assert quat.angle(turns[spine]) > 0.01  # the spine's frame is one that pairing turns
+    tiny.retarget(poor, xbot, optimize=False, source_mapping=oracle)
+    want = quat.mul(poor_rig.slot_rotations(poor.resample(tiny.session.fps)), turns[None])
+    np.testing.assert_allclose(quat.standardize(seen[-1][:, spine]), quat.standardize(want[:, spine]), atol=1e-9)
+    tiny.retarget(full, xbot, optimize=False)
+    np.testing.assert_allclose(seen[-1], rig.slot_rotations(full.resample(tiny.session.fps)), atol=1e-12)
+
+
 def test_120_fps_clip_comes_back_at_120_fps(tiny):
     motion, target = _pair("cmu-cesiumman", 240)
     assert motion.fps == pytest.approx(120, rel=1e-4)

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import quat
 from ..baseline import floor_shift, ground_offset, retarget_copy, same_rig, scale_root_motion, shifted
-from ..canonical import CanonicalRig, canonical_rig, paired_rig
+from ..canonical import CanonicalRig, canonical_rig, frame_turns, paired_rig
 from ..character import Character
 from ..errors import MappingError, ModelError, MomaError
 from ..features import target_static
@@ -226,12 +227,17 @@ class Retargeter:
         at_rate = motion.resample(session.fps)
         world = at_rate.fk()
         rotations = src.slot_rotations(at_rate, world)
-        # The network reads the source in its own frames, as it was trained; observed slots are served in
-        # frames paired with the target's, so a joint both rigs have keeps its world rotation on the same
-        # character (canonical.paired_rig). The network's slots keep the target's own frames.
+        # Observed slots are served in frames paired with the target's, so a joint both rigs have keeps its
+        # world rotation on the same character (canonical.paired_rig); the network's slots keep the target's
+        # own frames. The network reads the source in the frames it was trained in, a full rig's: where the
+        # source lacks the slot a frame aims at (a spine without spine1), turned into the target's.
         src_served = paired_rig(src, tgt.present) if keep else src
-        tgt_served = self._target_paired_with(tgt, src.present) if keep else tgt
+        tgt_paired = self._target_paired_with(tgt, src.present)
+        tgt_served = tgt_paired if keep else tgt
         served = None if src_served is src else src_served.slot_rotations(at_rate, world)
+        if tgt_paired is not tgt:
+            served = rotations if served is None else served
+            rotations = quat.normalize(quat.mul(rotations, frame_turns(tgt_paired, tgt)[None]))
         times["features"] = time.perf_counter() - t
         t = time.perf_counter()
         pred = predict_slot_rotations(session, rotations, src.present, target_static(tgt),
