@@ -184,3 +184,20 @@ def test_paired_rig_changes_only_the_frames_of_slots_both_rigs_have(mixamo):
     assert quat.angle(quat.mul(quat.conj(full.canonical_rest[hips_full]), paired.canonical_rest[hips_full])) > 0.05
     np.testing.assert_allclose(quat.standardize(paired.canonical_rest[hips_full]),
                                quat.standardize(lean.canonical_rest[hips_lean]), atol=1e-9)
+
+
+def test_a_rig_framed_from_its_motion_pairs_from_the_same_frames():
+    """Bandai's zero pose is not a pose, so its roll references come from the clip. Paired with CesiumMan
+    (no clavicles), the rig is rebuilt from the clip frames it kept: the same frames as building it from the
+    clip with the shared slots directly."""
+    motion = load_motion(real_path("motions", "bandai-1", "data", "dataset-1_walk_normal_001.bvh")).slice(0, 200)
+    rig = canonical_rig(motion.skeleton, motion=motion)
+    assert rig.reference_source == "motion" and rig.reference_world is not None
+    target = canonical_rig(load_character(real_path("characters", "khronos", "CesiumMan.gltf")).skeleton)
+    assert (rig.present & ~target.present).any()
+    paired = paired_rig(rig, target.present)
+    direct = canonical_rig(motion.skeleton, rig.mapping, motion=motion, shared_slots=rig.present & target.present)
+    np.testing.assert_allclose(quat.standardize(paired.canonical_rest), quat.standardize(direct.canonical_rest),
+                               atol=1e-12)
+    clavicle = rig.mapping.joint_for("clavicle_l")
+    np.testing.assert_allclose(paired.canonical_rest[clavicle], rig.canonical_rest[clavicle])  # not shared
