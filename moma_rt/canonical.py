@@ -295,6 +295,7 @@ def canonical_rig(skeleton: Skeleton, mapping: SlotMapping | None = None, motion
     mapping = mapping or map_skeleton(skeleton, overrides=overrides, deform_joints=deform_joints)
     if mapping.skeleton is not skeleton and mapping.skeleton.names != skeleton.names:
         raise MappingError("the mapping was made for another skeleton")
+
     def reference_world():  # up to 400 frames of the clip; computed only for a rig not standing
         step = max(1, motion.num_frames // 400)
         return tuple(w[::step] for w in motion.fk())
@@ -371,8 +372,8 @@ class _Builder:
         """``items`` (aims or roll references of slot ``s``) with those whose slots the other rig has first."""
         if self.shared is None or not self.shared[s]:
             return items
-        both = [it for it in items if all(self.shared[a] for a in slots_of(it))]
-        return both + [it for it in items if not all(self.shared[a] for a in slots_of(it))]
+        shared = [all(self.shared[a] for a in slots_of(it)) for it in items]
+        return [it for it, ok in zip(items, shared) if ok] + [it for it, ok in zip(items, shared) if not ok]
 
     def _followers(self) -> np.ndarray:
         sk = self.sk

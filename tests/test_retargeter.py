@@ -182,7 +182,9 @@ def test_the_network_reads_a_poorer_source_in_the_target_rigs_own_frames(tiny, m
     seen = []
     real = network.predict_slot_rotations
     monkeypatch.setattr(network, "predict_slot_rotations",
-                        lambda session, rot, *a, **k: seen.append(rot) or real(session, rot, *a, **k))
+                        lambda session, rot, *a, **k: seen.append(
+                            rot if k.get("input_turns") is None else quat.mul(rot, k["input_turns"]))
+                        or real(session, rot, *a, **k))
     full = _load("motion", XBOT, "walk").slice(0, 40)
     xbot = _load("character", XBOT)
     rig = canonical_rig(full.skeleton, motion=full)

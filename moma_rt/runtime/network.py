@@ -30,8 +30,9 @@ MIRROR = False
 # training data's mean pose relative to the served parent), not the network's: with nothing of them in the
 # clip, its prediction was worse than the mean pose on held-out clips (P1 "no fingers", docs/model.md).
 # So do the finger links, head, feet and toes the source never has, and spine1 and spine2 when it has
-# neither (fills.served_as_fill): the network's were worse than the fill on training clips too. A neck the
-# source never has, between a spine2 and a head it has, is served at rest under its served parent
+# neither (fills.served_as_fill): the network's were worse than the fill on training clips too; between a
+# spine and neck it has, on a target with both, those two are on the slerp between them (fills.served_between).
+# A neck the source never has, between a spine2 and a head it has, is served at rest under its served parent
 # (fills.served_at_rest), as a copy retarget does.
 FILL_UNSUPPORTED_LEAVES = True
 
@@ -40,7 +41,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
                            target_static: np.ndarray, *, keep_observed: bool = True, batch_size: int = 16,
                            hop: int | None = None, smooth_frames: float | None = None,
                            gaps: str = "interpolate", mirror: bool | None = None,
-                           fill_leaves: bool | None = None, served_rotations: np.ndarray | None = None) -> np.ndarray:
+                           fill_leaves: bool | None = None, served_rotations: np.ndarray | None = None,
+                           input_turns: np.ndarray | None = None) -> np.ndarray:
     """Canonical per-slot rotations of the target for every frame.
 
     Args:
@@ -66,9 +68,14 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
             observed slots are put back (0: none; None: ``SMOOTH_FRAMES``).
-        served_rotations: with ``keep_observed``, what observed slots are served as, when not their input
-            rotation: the source measured in frames paired with the target's (``canonical.paired_rig``),
-            while the network reads it in its own frames, as it was trained. (T, S, 4), or None.
+        served_rotations: with ``keep_observed``, what observed slots are served as, when not
+            ``slot_rotations``: the source measured in frames paired with the target's
+            (``canonical.paired_rig``). (T, S, 4), or None.
+        input_turns: per slot, a turn the network's input takes, ``slot_rotations * input_turns``: a poorer
+            source's rotations turned into the target's own frames (``canonical.frame_turns``), the frames
+            the network was trained in; observed slots are still served as ``slot_rotations`` (or
+            ``served_rotations``). Applied a batch of windows at a time, so the clip is not copied. (S, 4), or
+            None.
 
     Returns:
         (T, S, 4) float64 unit quaternions, heading restored.
@@ -89,10 +96,16 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
                                       batch_size=batch_size, hop=hop, smooth_frames=smooth_frames, gaps=gaps,
                                       mirror=mirror, fill_leaves=fill_leaves,
                                       served_rotations=None if served_rotations is None
-                                      else served_rotations[frames])[:t]
+                                      else served_rotations[frames], input_turns=input_turns)[:t]
+    def network_view(r: np.ndarray) -> np.ndarray:
+        """Rotations as the network reads them: ``input_turns`` applied. (..., T, S, 4) -> (..., T, S, 4)"""
+        return r if input_turns is None else quat.normalize(quat.mul(r, input_turns))
+
     # The heading per frame is small (T, 4); the heading-free inputs are made per batch of windows, so no
     # clip-long copy of the inputs exists besides the caller's. Same values as features.network_input.
-    yaw = features.heading(slot_rotations[:, hips])
+    hips_in = slot_rotations[:, hips] if input_turns is None else \
+        quat.normalize(quat.mul(slot_rotations[:, hips], input_turns[hips]))
+    yaw = features.heading(hips_in)
     slots = session.info.slots
     mean_local = session.info.mean_local_array()
     coupling = session.info.coupling()
@@ -101,7 +114,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         # Per-frame gaps are interpolated across the whole clip (a window alone may not see both ends).
         # float32 first, as the per-batch inputs are, so a per-frame mask that never changes gives the
         # same numbers as the slot mask.
-        given = features.remove_heading(slot_rotations, yaw).astype(np.float32)
+        given = features.remove_heading(network_view(slot_rotations), yaw).astype(np.float32)
         clip_fill = heuristic_fill(np.where(observed[..., None], given, 0.0).astype(np.float32), observed, slots,
                                    mean_local, coupling).astype(np.float32)
         del given
@@ -139,7 +152,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         lo, hi = int(starts[0]), int(starts[-1]) + length
         local = starts[:, None] - lo + offsets[None]
         seen = observed if observed.ndim == 1 else observed[lo:hi]
-        rot, mask, _ = features.network_input(slot_rotations[lo:hi], seen, hips)
+        rot, mask, _ = features.network_input(network_view(slot_rotations[lo:hi]), seen, hips)
         if clip_fill is not None:
             rot = clip_fill[lo:hi]
         elif session.info.fills_input:

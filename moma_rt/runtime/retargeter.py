@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import quat
 from ..baseline import floor_shift, ground_offset, retarget_copy, same_rig, scale_root_motion, shifted
 from ..canonical import CanonicalRig, canonical_rig, frame_turns, paired_rig
 from ..character import Character
@@ -235,14 +234,12 @@ class Retargeter:
         tgt_paired = self._target_paired_with(tgt, src.present)
         tgt_served = tgt_paired if keep else tgt
         served = None if src_served is src else src_served.slot_rotations(at_rate, world)
-        if tgt_paired is not tgt:
-            served = rotations if served is None else served
-            rotations = quat.normalize(quat.mul(rotations, frame_turns(tgt_paired, tgt)[None]))
+        turns = None if tgt_paired is tgt else frame_turns(tgt_paired, tgt)
         times["features"] = time.perf_counter() - t
         t = time.perf_counter()
         pred = predict_slot_rotations(session, rotations, src.present, target_static(tgt),
                                       keep_observed=keep, batch_size=self.batch_size, mirror=mirror,
-                                      served_rotations=served)
+                                      served_rotations=served, input_turns=turns)
         del rotations, served
         times["network"] = time.perf_counter() - t
         t = time.perf_counter()
