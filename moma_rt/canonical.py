@@ -158,6 +158,18 @@ class CanonicalRig:
         out[has] = p[sj[has]] - p[sj[ps[has]]]
         return out
 
+    @cached_property
+    def rest_slot_rotations(self) -> np.ndarray:
+        """Per slot, the rig's own rest pose as a slot rotation, ``W0_j C_j^-1``: how its rest bends away from
+        the canonical T-pose (a Mixamo spine's curve); the identity for absent slots. A joint holding its rest
+        rotation relative to its parent keeps this relation to its parent's slot rotation, also on a rig whose
+        rest is not a standing pose. (S, 4)"""
+        out = np.tile(quat.identity(), (self.slots.num_slots, 1))
+        sj = self.mapping.slot_joints
+        has = sj >= 0
+        out[has] = quat.mul(self.skeleton.rest_pose[0][sj[has]], quat.conj(self.canonical_rest[sj[has]]))
+        return quat.normalize(out)
+
     def static_token(self) -> np.ndarray:
         """The network's per-slot target description: canonical offset / height and a presence bit. (S, 4)"""
         tok = np.zeros((self.slots.num_slots, 4))

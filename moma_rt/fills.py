@@ -412,17 +412,24 @@ def served_at_rest(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     return out
 
 
-# Spine links a source lacks between a spine and a neck it has: each of spine1, spine2 and the neck takes an
-# equal share of the turn from the spine to the neck (see served_between).
+# Spine links a source lacks between a spine and a neck it has (see served_between and spine_links_between).
 SPINE_LINKS_BETWEEN = ("spine", ("spine1", "spine2"), "neck")
+# Both clavicles: the chest's turn, seen past the missing links (spine_links_between).
+SPINE_LINKS_CHEST = ("clavicle_l", "clavicle_r")
+# Shares of the estimated bend (spine1, spine2): of the chest's bend, which ends at spine2, and of the
+# neck's excess, which ends past it (without both clavicles).
+SPINE_BEND_SHARES_CHEST = (0.5, 1.0)
+SPINE_BEND_SHARES_NECK = (1.0 / 3.0, 2.0 / 3.0)
+# Radians: below about this much turn of the neck beyond the spine its direction is mostly noise, and the bend
+# along it fades in as |n|^2 / (|n|^2 + soft^2) (on the training clips less jitter: 1.037 -> 1.025x the truth's).
+SPINE_BEND_SOFT = 0.1
 
 
 def served_between(seen: np.ndarray, slots: SlotSet, target_present: np.ndarray | None = None) -> np.ndarray:
-    """Slots the runtime serves on the slerp from the observed spine to the observed neck, at equal shares of
-    the links (spine1 a third, spine2 two thirds of the way): spine1 and spine2 when the source has neither in
-    any frame but has the spine and the neck (P1's spine links; a rig with one spine joint), and the target
-    has both. In canonical rotations, so the two links bend as the template's straight spine would. The
-    chain fill there (spine1 copying the spine's local bend, then spine2 between it and the neck through the
+    """Slots the runtime serves between the observed spine and neck (:func:`spine_links_between`: from those
+    and the clavicles, about the target's rest curve): spine1 and spine2 when the source has neither in any
+    frame but has the spine and the neck (P1's spine links; a rig with one spine joint), and the target has
+    both. The chain fill there (spine1 copying the spine's local bend, then spine2 between it and the neck through the
     mean pose) was worse on every training clip group, and on the robots (whose "spine" is a pelvis bent far
     from the hips) hundreds of times copy's error (docs/model.md, stop 30). A target with one of the two
     links keeps the chain fill, which puts it between the spine and neck through the mean pose (slightly
@@ -449,13 +456,29 @@ def served_between(seen: np.ndarray, slots: SlotSet, target_present: np.ndarray 
 
 
 def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
-                        target_present: np.ndarray | None = None) -> np.ndarray:
-    """``rotations`` with the slots of :func:`served_between` on the spine-to-neck slerp at equal shares.
+                        target_present: np.ndarray | None = None,
+                        target_rest: np.ndarray | None = None) -> np.ndarray:
+    """``rotations`` with the slots of :func:`served_between` estimated from the spine, the neck and the
+    clavicles around them.
+
+    Turns are world turns away from the target's own rest pose, ``Q = R P^-1`` (``P`` = ``target_rest``).
+    With no bend of their own, spine1 and spine2 turn as the spine does (the rig's rest curve kept). Their
+    bend is the part of the chest's turn beyond the spine's (the mean of the two clavicles') that lies along
+    the neck's turn beyond the spine's, between none and all of the neck's (faded in over the neck's first
+    ``SPINE_BEND_SOFT`` radians, where its direction is noise): a shrug or one shoulder raised
+    moves the clavicles in opposite ways and averages out, a head turn moves only the neck, a bent spine moves
+    both. Spine2 takes the whole bend, spine1 half (``SPINE_BEND_SHARES_CHEST``). Without both clavicles, on
+    the source and the target, the bend is the neck's excess at a third and two thirds
+    (``SPINE_BEND_SHARES_NECK``): with ``target_rest`` None that is stop 30's equal-share slerp from the
+    spine to the neck. Chosen on the training clips with fingers (docs/model.md, stop 31).
 
     Args:
-        rotations: slot rotations. (..., T, S, 4)
+        rotations: slot rotations, served ones in the frames they go out in. (..., T, S, 4)
         seen: slots the source has, broadcastable to (..., T, S) along the last axis: (S,) or (..., 1, S).
         target_present: slots the target has, shaped like ``seen``; None: every slot.
+        target_rest: the target's rest pose as slot rotations in the frames the rotations go out in
+            (``CanonicalRig.rest_slot_rotations`` of the paired rig), (S, 4) or (..., 1, S, 4); None: the
+            canonical T-pose.
 
     Returns:
         A new array (the input when no slot is served between). (..., T, S, 4)
@@ -465,12 +488,39 @@ def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
         return rotations
     q = np.array(rotations, dtype=np.float64)
     below, links, above = SPINE_LINKS_BETWEEN
-    b, a = slots.index(below), slots.index(above)
-    for k, name in enumerate(links, start=1):
+    rest = quat.identity((slots.num_slots,)) if target_rest is None else np.asarray(target_rest, np.float64)
+
+    def turn(name: str) -> np.ndarray:  # the world turn from the target's rest
         i = slots.index(name)
+        return quat.mul(q[..., i, :], quat.conj(rest[..., i, :]))
+
+    spine = turn(below)
+
+    def beyond(name: str) -> np.ndarray:  # its turn beyond the spine's, as a world rotation vector
+        return quat.to_rotvec(quat.mul(turn(name), quat.conj(spine)))
+
+    neck = beyond(above)
+    bend = neck[..., None, :] * np.array(SPINE_BEND_SHARES_NECK)[:, None]  # (..., T, 2, 3)
+    if set(SPINE_LINKS_CHEST) <= set(slots.names):
+        sides = [slots.index(n) for n in SPINE_LINKS_CHEST]
+        has = np.asarray(seen, dtype=bool)[..., sides].all(axis=-1)
+        if target_present is not None:
+            has = has & np.asarray(target_present, dtype=bool)[..., sides].all(axis=-1)
+        has = np.broadcast_to(np.asarray(has)[..., None, None], neck.shape[:-1] + (1, 1))
+        if has.any():
+            left, right = (quat.mul(turn(n), quat.conj(spine)) for n in SPINE_LINKS_CHEST)
+            right = np.where(np.sum(left * right, axis=-1, keepdims=True) < 0, -right, right)
+            chest = quat.to_rotvec(quat.normalize(left + right))
+            size = np.linalg.norm(neck, axis=-1, keepdims=True)
+            along = neck / np.maximum(size, 1e-12)
+            shared = np.clip(np.sum(chest * along, axis=-1, keepdims=True), 0.0, size) * along
+            shared = shared * (size ** 2 / (size ** 2 + SPINE_BEND_SOFT ** 2))
+            bend = np.where(has, shared[..., None, :] * np.array(SPINE_BEND_SHARES_CHEST)[:, None], bend)
+    for k, name in enumerate(links):
+        i = slots.index(name)
+        link = quat.mul(quat.mul(quat.from_rotvec(bend[..., k, :]), spine), rest[..., i, :])
         where = np.broadcast_to(mask[..., i], q.shape[:-2])
-        q[..., i, :] = np.where(where[..., None], quat.slerp(q[..., b, :], q[..., a, :], k / (len(links) + 1)),
-                                q[..., i, :])
+        q[..., i, :] = np.where(where[..., None], quat.normalize(link), q[..., i, :])
     return q
 
 

@@ -389,14 +389,16 @@ def test_spine1_and_spine2_both_missing_are_served_between_the_spine_and_neck():
         assert not served_as_fill(one, slots)[[i1, i2]].any() and not served_between(one, slots).any()
 
 
-def test_spine_links_between_are_a_third_and_two_thirds_of_the_way_from_spine_to_neck():
-    """Exact on a batch of windows ((B, 1, S) masks, as training serves them) and on one clip ((S,)): rows
+def test_spine_links_between_without_clavicles_are_a_third_and_two_thirds_of_the_way_from_spine_to_neck():
+    """Without the clavicles (and the target's rest at the canonical T-pose) the links are stop 30's slerp.
+    Exact on a batch of windows ((B, 1, S) masks, as training serves them) and on one clip ((S,)): rows
     whose source has spine1 get nothing new, and no slot other than spine1 and spine2 changes."""
     from moma_rt.fills import spine_links_between
     rng = np.random.default_rng(7)
     rot = quat.normalize(rng.normal(size=(3, 5, S, 4)))
     seen = np.ones((3, 1, S), dtype=bool)
     seen[[0, 2], 0, idx("spine1")] = seen[[0, 2], 0, idx("spine2")] = False
+    seen[:, 0, idx("clavicle_l")] = False
     seen[1, 0, idx("spine2")] = False
     out = spine_links_between(rot, seen, SLOTS)
     spine, neck = rot[..., idx("spine"), :], rot[..., idx("neck"), :]
@@ -422,6 +424,80 @@ def test_spine_links_between_are_a_third_and_two_thirds_of_the_way_from_spine_to
     assert not served_as_fill(seen[0, 0], SLOTS)[idx("spine2")]
     batch_target = np.broadcast_to(target, seen.shape)
     np.testing.assert_array_equal(spine_links_between(rot, seen, SLOTS, batch_target), rot)
+
+
+def _bent_spine(rng, t: int = 6, bend_deg: float = 40.0):
+    """Slot rotations of a spine bent evenly over spine1 and spine2 on a rig with a random rest curve:
+    every joint's world turn from its rest (``R P^-1``) is the spine's, times half the bend for spine1 and
+    the whole bend for spine2, the neck and both clavicles (rigid on spine2). Returns (rotations, rest, bend
+    as a world rotation vector per frame)."""
+    rest = quat.normalize(quat.identity((S,)) + 0.3 * rng.normal(size=(S, 4)))
+    spine_turn = quat.normalize(rng.normal(size=(t, 4)))
+    axis = rng.normal(size=(t, 3))
+    bend = np.radians(bend_deg) * axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    turns = np.repeat(spine_turn[:, None], S, axis=1)
+    for name, share in (("spine1", 0.5), ("spine2", 1.0), ("neck", 1.0), ("clavicle_l", 1.0), ("clavicle_r", 1.0)):
+        turns[:, idx(name)] = quat.mul(quat.from_rotvec(share * bend), spine_turn)
+    return quat.mul(turns, rest), rest, bend
+
+
+def test_spine_links_between_recover_a_bend_the_neck_and_clavicles_agree_on():
+    """Exact where the rule's model holds: a spine bent evenly, the neck and clavicles rigid on spine2, on a
+    rig with its own rest curve: spine2 takes the whole bend and spine1 half, faded in by
+    |b|^2 / (|b|^2 + SPINE_BEND_SOFT^2) (documented), and the result does not depend on the heading."""
+    from moma_rt.fills import SPINE_BEND_SOFT, spine_links_between
+    rng = np.random.default_rng(11)
+    rot, rest, bend = _bent_spine(rng)
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("spine1"), idx("spine2")]] = False
+    given = rot.copy()
+    given[:, [idx("spine1"), idx("spine2")]] = quat.identity()  # what the source does not say
+    out = spine_links_between(given, seen, SLOTS, target_rest=rest)
+    size = np.linalg.norm(bend, axis=-1, keepdims=True)
+    fade = size ** 2 / (size ** 2 + SPINE_BEND_SOFT ** 2)
+    spine_turn = quat.mul(rot[:, idx("spine")], quat.conj(rest[idx("spine")]))
+    for name, share in (("spine1", 0.5), ("spine2", 1.0)):
+        want = quat.mul(quat.mul(quat.from_rotvec(share * fade * bend), spine_turn), rest[idx(name)])
+        np.testing.assert_allclose(quat.standardize(out[:, idx(name)]), quat.standardize(want), atol=1e-10)
+    # Without the fade the truth itself: at a large bend the fade is near 1.
+    np.testing.assert_allclose(quat.angle(quat.mul(quat.conj(out[:, idx("spine2")]), rot[:, idx("spine2")])),
+                               (1 - fade[:, 0]) * np.radians(40.0), atol=1e-9)
+    # Heading: turning every slot about the vertical turns the result the same way.
+    yaw = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), np.full((len(rot), 1), 0.7))
+    turned = spine_links_between(quat.mul(yaw, given), seen, SLOTS, target_rest=rest)
+    np.testing.assert_allclose(quat.standardize(turned), quat.standardize(quat.mul(yaw, out)), atol=1e-10)
+
+
+def test_spine_links_between_ignore_shrugs_and_head_turns():
+    """A shrug (the clavicles turned opposite ways, symmetrically) and a head turn (the neck alone) are not a
+    bent spine: with the spine straight over its rest curve, spine1 and spine2 keep the spine's turn from
+    rest exactly, whatever the shrug; on a bent spine a shrug changes nothing."""
+    from moma_rt.fills import spine_links_between
+    rng = np.random.default_rng(12)
+    rot, rest, bend = _bent_spine(rng, bend_deg=0.0)
+    seen = np.ones(S, dtype=bool)
+    seen[[idx("spine1"), idx("spine2")]] = False
+    spine_turn = quat.mul(rot[:, idx("spine")], quat.conj(rest[idx("spine")]))
+    shrug = quat.from_rotvec(np.radians(25.0) * np.array([0.0, 0.0, 1.0]) * np.ones((len(rot), 1)))
+    head = quat.from_rotvec(np.radians(50.0) * np.array([0.3, 0.9, 0.1]) * np.ones((len(rot), 1)))
+    moved = rot.copy()
+    for name, turn in (("clavicle_l", shrug), ("clavicle_r", quat.conj(shrug)), ("neck", head)):
+        moved[:, idx(name)] = quat.mul(turn, moved[:, idx(name)])
+    out = spine_links_between(moved, seen, SLOTS, target_rest=rest)
+    for name in ("spine1", "spine2"):
+        np.testing.assert_allclose(quat.standardize(out[:, idx(name)]),
+                                   quat.standardize(quat.mul(spine_turn, rest[idx(name)])), atol=1e-10)
+    rot, rest, bend = _bent_spine(rng)
+    shrugged = rot.copy()
+    for name, turn in (("clavicle_l", shrug), ("clavicle_r", quat.conj(shrug))):
+        # the shrug about the bent chest's own forward axis
+        chest = quat.mul(quat.from_rotvec(bend), quat.mul(rot[:, idx("spine")], quat.conj(rest[idx("spine")])))
+        local = quat.mul(quat.mul(chest, turn), quat.conj(chest))
+        shrugged[:, idx(name)] = quat.mul(local, shrugged[:, idx(name)])
+    links = [idx("spine1"), idx("spine2")]
+    np.testing.assert_allclose(
+        quat.standardize(spine_links_between(shrugged, seen, SLOTS, target_rest=rest)[:, links]),
+        quat.standardize(spine_links_between(rot, seen, SLOTS, target_rest=rest)[:, links]), atol=1e-10)
 
 
 def test_served_as_fill_on_a_batch_is_row_by_row():

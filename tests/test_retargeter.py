@@ -668,10 +668,11 @@ def test_toes_the_source_lacks_get_the_fill_not_the_network():
 
 
 def test_spine1_and_spine2_a_source_lacks_are_served_between_its_spine_and_neck():
-    """A source without spine1 and spine2 (P1's spine links): spine1 is served a third and spine2 two thirds
-    of the way on the slerp from the observed spine to the observed neck (fills.served_between), not the
-    network's correction nor the chain fill the network reads; the observed spine, neck and head keep the
-    source's rotations."""
+    """A source without spine1 and spine2 (P1's spine links): both are served from the observed spine, neck
+    and clavicles about the target's rest (fills.spine_links_between; without clavicles a third and two
+    thirds of the way on the slerp from the spine to the neck), not the network's correction nor the chain
+    fill the network reads; the observed spine, neck and head keep the source's rotations."""
+    from moma_rt.fills import spine_links_between
     from moma_rt.fills import heuristic_fill
     slots = default_slots()
     t, s = 24, slots.num_slots
@@ -683,14 +684,21 @@ def test_spine1_and_spine2_a_source_lacks_are_served_between_its_spine_and_neck(
     model = _TurningModel(16, 0.5, mean_local)
     static = np.zeros((s, 4))
     static[:, 3] = 1.0  # a target with every slot: the links at a third and two thirds
-    served = predict_slot_rotations(model, rot, observed, static, smooth_frames=0)
+    rest = quat.normalize(quat.identity((s,)) + 0.2 * rng.normal(size=(s, 4)))
+    served = predict_slot_rotations(model, rot, observed, static, smooth_frames=0, target_rest=rest)
     network = predict_slot_rotations(model, rot, observed, static, smooth_frames=0, fill_leaves=False)
     fill = heuristic_fill(rot, observed, slots, mean_local)
+    want = spine_links_between(rot, observed, slots, target_rest=rest)
+    no_clavicles = observed.copy()
+    no_clavicles[slots.index("clavicle_r")] = False
+    without = predict_slot_rotations(model, rot, no_clavicles, static, smooth_frames=0)
     spine, neck = rot[:, slots.index("spine")], rot[:, slots.index("neck")]
     for name, share in (("spine1", 1 / 3), ("spine2", 2 / 3)):
         i = slots.index(name)
-        np.testing.assert_allclose(quat.standardize(served[:, i]),
+        np.testing.assert_allclose(quat.standardize(served[:, i]), quat.standardize(want[:, i]), atol=1e-5)
+        np.testing.assert_allclose(quat.standardize(without[:, i]),
                                    quat.standardize(quat.slerp(spine, neck, share)), atol=1e-5)
+        assert np.min(quat.angle(quat.mul(quat.conj(without[:, i]), served[:, i]))) > 1e-3, name
         assert np.min(quat.angle(quat.mul(quat.conj(network[:, i]), served[:, i]))) > 0.05, name
         assert np.min(quat.angle(quat.mul(quat.conj(fill[:, i]), served[:, i]))) > 0.01, name
     for name in ("neck", "spine", "head"):

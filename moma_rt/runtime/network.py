@@ -31,7 +31,8 @@ MIRROR = False
 # clip, its prediction was worse than the mean pose on held-out clips (P1 "no fingers", docs/model.md).
 # So do the finger links, head, feet and toes the source never has, and spine1 and spine2 when it has
 # neither (fills.served_as_fill): the network's were worse than the fill on training clips too; between a
-# spine and neck it has, on a target with both, those two are on the slerp between them (fills.served_between).
+# spine and neck it has, on a target with both, those two are estimated from those and the clavicles, about the
+# target's rest curve (fills.served_between, fills.spine_links_between).
 # A neck the source never has, between a spine2 and a head it has, is served at rest under its served parent
 # (fills.served_at_rest), as a copy retarget does.
 FILL_UNSUPPORTED_LEAVES = True
@@ -42,7 +43,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
                            hop: int | None = None, smooth_frames: float | None = None,
                            gaps: str = "interpolate", mirror: bool | None = None,
                            fill_leaves: bool | None = None, served_rotations: np.ndarray | None = None,
-                           input_turns: np.ndarray | None = None) -> np.ndarray:
+                           input_turns: np.ndarray | None = None,
+                           target_rest: np.ndarray | None = None) -> np.ndarray:
     """Canonical per-slot rotations of the target for every frame.
 
     Args:
@@ -61,8 +63,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         fill_leaves: with ``keep_observed``, finger, face and tail slots of a group the source observes
             nowhere, and the other slots of ``fills.served_as_fill`` it never observes (finger links, head,
             feet, toes), are served as the heuristic fill around their served neighbours; spine1 and spine2
-            it never observes, between a spine and neck it does, on the slerp between those at equal shares
-            (``fills.served_between``); and a neck it never observes (between an observed spine2 and head) at
+            it never observes, between a spine and neck it does, from those and the clavicles
+            (``fills.served_between``, ``fills.spine_links_between``); and a neck it never observes (between an observed spine2 and head) at
             rest under its served parent (``fills.served_at_rest``) (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
@@ -76,6 +78,10 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             the network was trained in; observed slots are still served as ``slot_rotations`` (or
             ``served_rotations``). Applied a batch of windows at a time, so the clip is not copied. (S, 4), or
             None.
+        target_rest: the target's rest pose as slot rotations, in the frames served slots go out in
+            (``CanonicalRig.rest_slot_rotations`` of the paired target): spine links served between the spine
+            and neck keep the rig's rest curve (``fills.spine_links_between``). (S, 4), or None: the canonical
+            T-pose.
 
     Returns:
         (T, S, 4) float64 unit quaternions, heading restored.
@@ -96,7 +102,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
                                       batch_size=batch_size, hop=hop, smooth_frames=smooth_frames, gaps=gaps,
                                       mirror=mirror, fill_leaves=fill_leaves,
                                       served_rotations=None if served_rotations is None
-                                      else served_rotations[frames], input_turns=input_turns)[:t]
+                                      else served_rotations[frames], input_turns=input_turns,
+                                      target_rest=target_rest)[:t]
     def network_view(r: np.ndarray) -> np.ndarray:
         """Rotations as the network reads them: ``input_turns`` applied. (..., T, S, 4) -> (..., T, S, 4)"""
         return r if input_turns is None else quat.normalize(quat.mul(r, input_turns))
@@ -206,7 +213,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             for r in rest:
                 pred[:, r] = pred[:, slots.parents[r]]
             if between_seen is not None:
-                pred = spine_links_between(pred, between_seen, slots, target_has)
+                pred = spine_links_between(pred, between_seen, slots, target_has, target_rest)
             if leaves is not None:
                 # Rule 5 (a finger the source lacks takes a neighbour's bends) only here: the network's input
                 # keeps the fill it was trained on.

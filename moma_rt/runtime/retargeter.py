@@ -239,7 +239,8 @@ class Retargeter:
         t = time.perf_counter()
         pred = predict_slot_rotations(session, rotations, src.present, target_static(tgt),
                                       keep_observed=keep, batch_size=self.batch_size, mirror=mirror,
-                                      served_rotations=served, input_turns=turns)
+                                      served_rotations=served, input_turns=turns,
+                                      target_rest=tgt_served.rest_slot_rotations)
         del rotations, served
         times["network"] = time.perf_counter() - t
         t = time.perf_counter()
