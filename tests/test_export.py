@@ -281,8 +281,10 @@ def test_served_fill_loss_ignores_the_slots_the_runtime_serves_as_the_fill():
 
 def test_served_fill_serves_missing_spine_links_between_the_spine_and_neck():
     """loss_on="served_fill" with spine1 and spine2 absent from the window (spine and neck observed): both are
-    served on the spine-to-neck slerp, as the runtime serves them (fills.served_between), whatever the
-    network outputs there."""
+    served as the runtime serves them (fills.spine_links_between; training's rig tables carry no rest pose,
+    so about the canonical T-pose), whatever the network outputs there; without the clavicles that is the
+    spine-to-neck slerp at a third and two thirds."""
+    from moma_rt.fills import spine_links_between
     from moma_rt import quat
     from moma_rt.export.train import served_output
     from moma_rt.slots import default_slots
@@ -295,10 +297,15 @@ def test_served_fill_serves_missing_spine_links_between_the_spine_and_neck():
     p = q.clone()
     p[:, :, [s1, s2]] = torch.tensor([0.0, 1.0, 0.0, 0.0])
     out = served_output(p, batch, "served_fill").numpy()
+    want = spine_links_between(q.numpy(), np.ones((2, 1, 62), dtype=bool) & (mask.numpy()[:, :1] > 0), slots)
+    for i in (s1, s2):
+        np.testing.assert_allclose(quat.standardize(out[:, :, i]), quat.standardize(want[:, :, i]), atol=1e-5)
+    np.testing.assert_array_equal(out[:, :, sp], q[:, :, sp].numpy())
+    mask[:, :, slots.index("clavicle_l")] = 0.0
+    out = served_output(p, {"rotations": q, "source_mask": mask}, "served_fill").numpy()
     for i, share in ((s1, 1 / 3), (s2, 2 / 3)):
         want = quat.slerp(q[:, :, sp].numpy(), q[:, :, neck].numpy(), share)
         np.testing.assert_allclose(quat.standardize(out[:, :, i]), quat.standardize(want), atol=1e-5)
-    np.testing.assert_array_equal(out[:, :, sp], q[:, :, sp].numpy())
 
 
 def test_a_fine_tune_starts_from_the_given_weights(tiny_run, data, tmp_path):

@@ -761,3 +761,39 @@ def test_a_clip_shorter_than_the_window_is_served_as_training_fills_it(tiny):
     own = predict_slot_rotations(three, rot, observed, tgt.static_token(), keep_observed=False)
     assert not np.allclose(own, predict_slot_rotations(session, rot, observed, tgt.static_token(),
                                                        keep_observed=False), atol=1e-6)
+
+
+def test_spine_links_a_source_lacks_are_better_than_copy_on_a_real_run(default_model):  # noqa: F811
+    """P1's spine links on Soldier's own run (a training clip), through the Retargeter: spine1 and spine2,
+    served from the spine, neck and clavicles about the rig's rest curve (fills.spine_links_between), put
+    spine2 (spine1's bone) and the bone ends above them (neck, clavicles) nearer the truth than copy, which
+    holds both at the spine's canonical rotation (stop 30's slerp to the neck: 2x copy on the removed joints).
+    Measured on these 60 frames: removed joints 0.11x copy, bone ends 0.55x."""
+    from moma_rt.baseline import retarget_copy
+    from moma_rt.evaluation.p1_cross_skeleton import _p1_spine, p1_bone_ends, p1_removed_joints
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    soldier = ("characters", "mixamo", "Soldier.glb")
+    character = _load("character", soldier)
+    retargeter = Retargeter(default_model, threads=1)
+    full = _load("motion", soldier, "Run").resample(retargeter.session.fps).slice(0, 60)
+    rig = canonical_rig(full.skeleton, motion=full)
+    removed = p1_removed_joints(rig, _p1_spine)
+    poor = remove_joints(full, [full.skeleton.names[j] for j in removed], end_sites=True)
+    kept = [full.skeleton.names.index(n) for n in poor.skeleton.names]
+    oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
+    poor_rig = canonical_rig(poor.skeleton, oracle, motion=poor)
+    hips = rig.mapping.joint_for("hips")
+    truth = full.fk()[1]
+    truth = truth - truth[:, hips:hips + 1]
+
+    def errors(out):
+        p = out.fk()[1]
+        p = p - p[:, hips:hips + 1]
+        return [float(np.mean(np.sum((p[:, js] - truth[:, js]) ** 2, axis=-1))) / rig.height ** 2
+                for js in (removed, p1_bone_ends(rig, removed))]
+
+    moma = errors(retargeter.retarget(poor, character, optimize=False, source_mapping=oracle).motion)
+    copy = errors(retarget_copy(poor, character, source_rig=poor_rig, target_rig=rig))
+    assert moma[0] < 0.3 * copy[0] and moma[1] < 0.75 * copy[1], (moma, copy)

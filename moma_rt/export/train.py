@@ -130,7 +130,7 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
     ``fill``: the slots :func:`moma_rt.fills.served_as_fill` names for what the window observes are served
     as their input too (the heuristic fill), those of :func:`moma_rt.fills.served_at_rest` at rest
     under their served parent, and those of :func:`moma_rt.fills.served_between` between the spine and neck,
-    as the runtime serves them.
+    as the runtime serves them (the spine links about the canonical T-pose, not the rig's rest).
     """
     given = batch["source_mask"] > 0
     seen = given.any(dim=1, keepdim=True)  # (B, 1, S)
@@ -147,8 +147,9 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
         # parent (fills.served_at_rest).
         rest = torch.from_numpy(served_at_rest(seen.numpy(), slots)).unsqueeze(-1)
         out = torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
-        # Spine links it never has, between a spine and neck it has, on the slerp between them
-        # (fills.served_between); from the given rotations only, so no gradient is lost.
+        # Spine links it never has, between a spine and neck it has, as the runtime serves them
+        # (fills.spine_links_between); from the given rotations only, so no gradient is lost. The rig tables
+        # carry no rest pose, so about the canonical T-pose (the runtime uses the target's rest curve).
         between = served_between(seen.numpy(), slots, target)
         if between.any():
             slerped = spine_links_between(batch["rotations"].detach().numpy(), seen.numpy(), slots, target)
