@@ -87,6 +87,26 @@ def test_tiny_training_writes_a_complete_checkpoint(tiny_run):
     assert np.isfinite(ck["validation"]["total"])
 
 
+def test_the_dataset_cache_keeps_each_rigs_rest_pose(tiny_run):
+    """The cached rig tables carry each rig's rest pose as slot rotations (served spine links bend about it):
+    unit quaternions, not the T-pose for a Mixamo rig (its spine curves at rest), and the sampler's batches
+    carry the target rig's."""
+    from moma_rt import quat
+    from moma_rt.export.batches import MaskConfig, Sampler
+    from moma_rt.export.data import load_dataset
+    cached, _ = tiny_run
+    ds = load_dataset(next((cached / "cache").glob("dataset_*.npz")))
+    rests = np.stack([r.rest for r in ds.rigs.values()])
+    assert rests.shape[1:] == (62, 4)
+    np.testing.assert_allclose(np.linalg.norm(rests, axis=-1), 1.0, atol=1e-5)
+    spine1 = default_slots().index("spine1")
+    mixamo = [r for k, r in ds.rigs.items() if "mixamo" in k.lower() and r.present[spine1]]
+    assert mixamo and max(float(quat.angle(r.rest[spine1].astype(np.float64))) for r in mixamo) > 0.05
+    batch = Sampler(ds, 8, MaskConfig(), seed=0).sample(4)
+    tables = np.stack([r.rest for r in ds.train_rigs()])
+    assert all(any(np.array_equal(b, t) for t in tables) for b in batch.target_rest)
+
+
 def test_training_resumes_from_its_checkpoint(tiny_run, data):
     from moma_rt.export.train import TrainConfig, train
     out, ckpt = tiny_run
@@ -281,9 +301,9 @@ def test_served_fill_loss_ignores_the_slots_the_runtime_serves_as_the_fill():
 
 def test_served_fill_serves_missing_spine_links_between_the_spine_and_neck():
     """loss_on="served_fill" with spine1 and spine2 absent from the window (spine and neck observed): both are
-    served as the runtime serves them (fills.spine_links_between; training's rig tables carry no rest pose,
-    so about the canonical T-pose), whatever the network outputs there; without the clavicles that is the
-    spine-to-neck slerp at a third and two thirds."""
+    served as the runtime serves them (fills.spine_links_between, about the batch's ``target_rest``, the
+    target rigs' rest poses; without it the canonical T-pose), whatever the network outputs there; without
+    the clavicles and at the T-pose that is the spine-to-neck slerp at a third and two thirds."""
     from moma_rt.fills import spine_links_between
     from moma_rt import quat
     from moma_rt.export.train import served_output
@@ -301,6 +321,13 @@ def test_served_fill_serves_missing_spine_links_between_the_spine_and_neck():
     for i in (s1, s2):
         np.testing.assert_allclose(quat.standardize(out[:, :, i]), quat.standardize(want[:, :, i]), atol=1e-5)
     np.testing.assert_array_equal(out[:, :, sp], q[:, :, sp].numpy())
+    rest = quat.normalize(quat.identity((2, 62)) + 0.2 * np.random.default_rng(3).normal(size=(2, 62, 4)))
+    out = served_output(p, dict(batch, target_rest=torch.from_numpy(rest.astype(np.float32))), "served_fill").numpy()
+    want = spine_links_between(q.numpy(), np.ones((2, 1, 62), dtype=bool) & (mask.numpy()[:, :1] > 0), slots,
+                               None, rest[:, None].astype(np.float32))
+    for i in (s1, s2):
+        np.testing.assert_allclose(quat.standardize(out[:, :, i]), quat.standardize(want[:, :, i]), atol=1e-5)
+    assert quat.angle(quat.mul(quat.conj(out[:, :, s2]), served_output(p, batch, "served_fill").numpy()[:, :, s2])).max() > 1e-3
     mask[:, :, slots.index("clavicle_l")] = 0.0
     out = served_output(p, {"rotations": q, "source_mask": mask}, "served_fill").numpy()
     for i, share in ((s1, 1 / 3), (s2, 2 / 3)):

@@ -56,6 +56,7 @@ class Batch:
     path: np.ndarray           # (B, J, J) float32
     joint_weight: np.ndarray   # (B, J) float32, 1 for joints the loss uses
     slot_weight: np.ndarray    # (B, S) float32, slots whose rotation the loss compares
+    target_rest: np.ndarray    # (B, S, 4) float32, the target's rest pose as slot rotations (served spine links)
 
 
 def pad_tables(rigs: list[RigTable], num_joints: int) -> dict[str, np.ndarray]:
@@ -64,7 +65,8 @@ def pad_tables(rigs: list[RigTable], num_joints: int) -> dict[str, np.ndarray]:
     out = {"bones": np.zeros((n, num_joints, 3), np.float32), "bone_slot": np.zeros((n, num_joints), np.int64),
            "path": np.zeros((n, num_joints, num_joints), np.float32), "valid": np.zeros((n, num_joints), bool),
            "present": np.zeros((n, rigs[0].present.shape[0]), bool),
-           "static": np.zeros((n,) + rigs[0].static.shape, np.float32)}
+           "static": np.zeros((n,) + rigs[0].static.shape, np.float32),
+           "rest": np.zeros((n,) + rigs[0].rest.shape, np.float32)}
     for i, r in enumerate(rigs):
         j = r.bones.shape[0]
         out["bones"][i, :j] = r.bones
@@ -73,6 +75,7 @@ def pad_tables(rigs: list[RigTable], num_joints: int) -> dict[str, np.ndarray]:
         out["valid"][i, :j] = r.valid
         out["present"][i] = r.present
         out["static"][i] = r.static
+        out["rest"][i] = r.rest
     return out
 
 
@@ -181,7 +184,8 @@ class Sampler:
         path = tb["path"][rig_of]
         blocked = np.einsum("bij,bj->bi", path, (~bone_ok).astype(np.float32)) > 0
         joint_w = (tb["valid"][rig_of] & ~blocked).astype(np.float32)
-        return Batch(rot, mask, tb["static"][rig_of], truth, tb["bones"][rig_of], bone_slot, path, joint_w, slot_w)
+        return Batch(rot, mask, tb["static"][rig_of], truth, tb["bones"][rig_of], bone_slot, path, joint_w, slot_w,
+                     tb["rest"][rig_of])
 
     def hold_leaves(self, window: np.ndarray, present: np.ndarray, rng) -> np.ndarray:
         """The window with its fingers and end slots held still relative to their parents: at the rest pose

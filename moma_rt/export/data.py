@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import features
+from .. import features, quat
 from ..canonical import CanonicalRig, canonical_rig
 from ..errors import MomaError
 from ..io import list_clips, load_character, load_motion
@@ -125,6 +125,7 @@ class RigTable:
     bone_slot: np.ndarray  # (J,) int, slot turning each bone
     path: np.ndarray  # (J, J) float32, path[j, i] = 1 when bone i lies between the hips and joint j
     valid: np.ndarray  # (J,) bool, joints below the hips (the loss's joints)
+    rest: np.ndarray  # (S, 4) float32, the rig's rest pose as slot rotations (CanonicalRig.rest_slot_rotations)
 
 
 def rig_table(rig: CanonicalRig, key: str) -> RigTable:
@@ -156,7 +157,8 @@ def rig_table(rig: CanonicalRig, key: str) -> RigTable:
         bones[j] = (cp[j] - cp[p]) / rig.height
         path[j] = path[p]
         path[j, j] = 1.0
-    return RigTable(key, rig.present.copy(), rig.static_token().astype(np.float32), bones, bone_slot, path, valid)
+    return RigTable(key, rig.present.copy(), rig.static_token().astype(np.float32), bones, bone_slot, path, valid,
+                    rig.rest_slot_rotations.astype(np.float32))
 
 
 def _fk_depth(parent: np.ndarray, j: int) -> int:
@@ -303,6 +305,9 @@ def _skeleton_key(rel: str) -> str:
     return rel
 
 
+_RIG_FIELDS = ("present", "static", "bones", "bone_slot", "path", "valid", "rest")
+
+
 def save_dataset(ds: Dataset, path: str | Path) -> None:
     """Cache a Dataset as one NPZ (derived from the data folder: keep it out of the repository)."""
     arrays = {"meta": np.array(json.dumps({
@@ -313,7 +318,7 @@ def save_dataset(ds: Dataset, path: str | Path) -> None:
         arrays[f"clip{i}_rot"] = c.rotations
         arrays[f"clip{i}_present"] = c.present
     for i, (k, r) in enumerate(ds.rigs.items()):
-        for name in ("present", "static", "bones", "bone_slot", "path", "valid"):
+        for name in _RIG_FIELDS:
             arrays[f"rig{i}_{name}"] = getattr(r, name)
     from ..io.atomic import atomic_path
     with atomic_path(path) as tmp:
@@ -331,5 +336,8 @@ def load_dataset(path: str | Path, slots: SlotSet | None = None) -> Dataset:
     for i, (key, group, rig_key) in enumerate(meta["clips"]):
         ds.clips.append(ClipData(key, group, rig_key, z[f"clip{i}_rot"], z[f"clip{i}_present"]))
     for i, k in enumerate(meta["rigs"]):
-        ds.rigs[k] = RigTable(k, *(z[f"rig{i}_{n}"] for n in ("present", "static", "bones", "bone_slot", "path", "valid")))
+        # A cache from before stop 31 has no rest poses: the canonical T-pose stands in for them.
+        rest = z[f"rig{i}_rest"] if f"rig{i}_rest" in z.files else \
+            np.tile(quat.identity(dtype=np.float32), (len(ds.slots.names), 1))
+        ds.rigs[k] = RigTable(k, *(z[f"rig{i}_{n}"] for n in _RIG_FIELDS[:-1]), rest)
     return ds

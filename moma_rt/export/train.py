@@ -130,7 +130,7 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
     ``fill``: the slots :func:`moma_rt.fills.served_as_fill` names for what the window observes are served
     as their input too (the heuristic fill), those of :func:`moma_rt.fills.served_at_rest` at rest
     under their served parent, and those of :func:`moma_rt.fills.served_between` between the spine and neck,
-    as the runtime serves them (the spine links about the canonical T-pose, not the rig's rest).
+    as the runtime serves them (the spine links about the target's rest, ``target_rest``, when the batch has it).
     """
     given = batch["source_mask"] > 0
     seen = given.any(dim=1, keepdim=True)  # (B, 1, S)
@@ -148,11 +148,13 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
         rest = torch.from_numpy(served_at_rest(seen.numpy(), slots)).unsqueeze(-1)
         out = torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
         # Spine links it never has, between a spine and neck it has, as the runtime serves them
-        # (fills.spine_links_between); from the given rotations only, so no gradient is lost. The rig tables
-        # carry no rest pose, so about the canonical T-pose (the runtime uses the target's rest curve).
+        # (fills.spine_links_between, about the target's rest curve); from the given rotations only, so no
+        # gradient is lost.
         between = served_between(seen.numpy(), slots, target)
         if between.any():
-            slerped = spine_links_between(batch["rotations"].detach().numpy(), seen.numpy(), slots, target)
+            rest = batch.get("target_rest")
+            rest = None if rest is None else rest.unsqueeze(1).numpy()  # (B, 1, S, 4)
+            slerped = spine_links_between(batch["rotations"].detach().numpy(), seen.numpy(), slots, target, rest)
             out = torch.where(torch.from_numpy(between).unsqueeze(-1),
                               torch.from_numpy(slerped).to(out.dtype), out)
     return out
