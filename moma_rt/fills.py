@@ -412,6 +412,39 @@ def served_at_rest(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
     return out
 
 
+def rest_under_parent(rotations: np.ndarray, mask: np.ndarray, slots: SlotSet,
+                      target_rest: np.ndarray | None = None) -> np.ndarray:
+    """``rotations`` with the slots of ``mask`` at rest under their parent slot: turned from the target's rest
+    pose as their parent is, ``R_s = R_p P_p^-1 P_s`` (``P`` = ``target_rest``), so the rig's own rest bend
+    between them is kept; with ``target_rest`` None the parent's canonical rotation (the canonical T-pose).
+    Slots are done parents first, so a chain of them follows its first served ancestor. On P1's neck, on the
+    training clips with fingers (removed bones, the fill alone), the rig's rest against the T-pose: Mixamo/FBX
+    7.58e-5 -> 7.08e-5, robots 1.698e-2 -> 1.669e-2 (better on all 26; docs/model.md, stop 31).
+
+    Args:
+        rotations: slot rotations. (..., T, S, 4)
+        mask: slots to put at rest, (S,) or broadcastable to (..., 1, S).
+        target_rest: the target's rest pose as slot rotations, (S, 4) or (..., 1, S, 4); None: the T-pose.
+
+    Returns:
+        A new array (the input when ``mask`` is empty). (..., T, S, 4)
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if not mask.any():
+        return rotations
+    q = np.array(rotations, dtype=np.float64)
+    rest = None if target_rest is None else np.asarray(target_rest, np.float64)
+    for i in np.flatnonzero(mask.reshape(-1, mask.shape[-1]).any(axis=0)):  # parents come first in slot order
+        p = int(slots.parents[i])
+        if p < 0:
+            continue
+        held = q[..., p, :] if rest is None else \
+            quat.mul(q[..., p, :], quat.mul(quat.conj(rest[..., p, :]), rest[..., i, :]))
+        where = np.broadcast_to(mask[..., i], q.shape[:-2])
+        q[..., i, :] = np.where(where[..., None], quat.normalize(held), q[..., i, :])
+    return q
+
+
 # Spine links a source lacks between a spine and a neck it has (see served_between and spine_links_between).
 SPINE_LINKS_BETWEEN = ("spine", ("spine1", "spine2"), "neck")
 # Both clavicles: the chest's turn, seen past the missing links (spine_links_between).

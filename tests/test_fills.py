@@ -695,3 +695,30 @@ def test_rule_five_takes_the_nearest_seen_finger_and_spares_a_finger_with_a_link
     seen[[idx("index1_l"), idx("index3_l")]] = False  # index2 seen: rule 1 puts index1 between hand and index2
     out = chain_fill(rot, seen, SLOTS, neighbour_fingers=True)
     assert quat.angle(quat.mul(quat.conj(_local(out, idx("index1_l"))), _local(rot, idx("middle1_l")))).min() > 1e-3
+
+
+def test_rest_under_parent_keeps_the_rigs_rest_bend_to_the_parent():
+    """A neck held at rest under spine2: with the target's rest pose it turns from its rest exactly as spine2
+    does (the truth when the rig's neck keeps its rest local rotation), with none the T-pose's canonical
+    rotation of spine2; a batch mask ((B, 1, S)) serves row by row, and other slots never change."""
+    from moma_rt.fills import rest_under_parent
+    rng = np.random.default_rng(21)
+    rest = quat.normalize(quat.identity((S,)) + 0.3 * rng.normal(size=(S, 4)))
+    turns = quat.normalize(rng.normal(size=(2, 5, S, 4)))
+    neck, spine2 = idx("neck"), idx("spine2")
+    turns[..., neck, :] = turns[..., spine2, :]  # the neck holds its rest relative to spine2
+    truth = quat.mul(turns, rest)
+    given = truth.copy()
+    given[..., neck, :] = quat.identity()
+    mask = np.zeros((2, 1, S), dtype=bool)
+    mask[0, 0, neck] = True
+    out = rest_under_parent(given, mask, SLOTS, rest[None, None])
+    np.testing.assert_allclose(quat.standardize(out[0, :, neck]), quat.standardize(truth[0, :, neck]), atol=1e-12)
+    np.testing.assert_array_equal(out[1], given[1])
+    others = np.ones(S, dtype=bool)
+    others[neck] = False
+    np.testing.assert_array_equal(out[..., others, :], given[..., others, :])
+    canonical = rest_under_parent(given[0], mask[0, 0], SLOTS)
+    np.testing.assert_allclose(canonical[:, neck], given[0, :, spine2])
+    assert quat.angle(quat.mul(quat.conj(canonical[:, neck]), truth[0, :, neck])).min() > 1e-3
+    assert rest_under_parent(given, np.zeros(S, dtype=bool), SLOTS, rest) is given

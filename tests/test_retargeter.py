@@ -726,6 +726,12 @@ def test_a_neck_the_source_never_has_is_served_at_rest_under_its_served_parent()
     model = _TurningModel(16, 0.5, mean_local)
     served = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0)
     network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
+    # About the target's own rest: the neck turns from its rest as the served spine2 turns from its own.
+    target_rest = quat.normalize(quat.identity((s,)) + 0.2 * rng.normal(size=(s, 4)))
+    rested = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0,
+                                    target_rest=target_rest)
+    want = quat.mul(rot[:, spine2], quat.mul(quat.conj(target_rest[spine2]), target_rest[neck]))
+    np.testing.assert_allclose(quat.standardize(rested[:, neck]), quat.standardize(want), atol=1e-5)
     np.testing.assert_allclose(quat.standardize(served[:, neck]), quat.standardize(served[:, spine2]), atol=1e-6)
     np.testing.assert_allclose(quat.standardize(served[:, head]), quat.standardize(rot[:, head]), atol=1e-5)
     assert np.min(quat.angle(quat.mul(quat.conj(network[:, neck]), served[:, neck]))) > 0.05
@@ -763,23 +769,28 @@ def test_a_clip_shorter_than_the_window_is_served_as_training_fills_it(tiny):
                                                        keep_observed=False), atol=1e-6)
 
 
-def test_spine_links_a_source_lacks_are_better_than_copy_on_a_real_run(default_model):  # noqa: F811
-    """P1's spine links on Soldier's own run (a training clip), through the Retargeter: spine1 and spine2,
-    served from the spine, neck and clavicles about the rig's rest curve (fills.spine_links_between), put
-    spine2 (spine1's bone) and the bone ends above them (neck, clavicles) nearer the truth than copy, which
-    holds both at the spine's canonical rotation (stop 30's slerp to the neck: 2x copy on the removed joints).
-    Measured on these 60 frames: removed joints 0.11x copy, bone ends 0.55x."""
+@pytest.mark.parametrize("pattern, clip", [("spine links", ("Soldier.glb", "Run")), ("neck", ("Xbot.glb", "headShake"))])
+def test_torso_links_a_source_lacks_are_better_than_copy_on_real_clips(default_model, pattern, clip):  # noqa: F811
+    """P1's spine links on Soldier's own run and its neck on Xbot's head shake (training clips), through the
+    Retargeter. Spine1 and
+    spine2 are served from the spine, neck and clavicles about the rig's rest curve
+    (fills.spine_links_between); a missing neck at the rig's rest under spine2 (fills.rest_under_parent).
+    Both put the joints and the bone ends above them nearer the truth than copy, which holds missing links
+    at their parent's canonical rotation (stop 30's slerp to the neck: 2x copy on spine2's position).
+    Measured on these 60 frames, removed joints / bone ends over copy's: spine links 0.11x / 0.55x; neck
+    exact for both / 0.56x (on Soldier's run the rig's rest neck is worse, 6.3e-7 against 2.2e-7: the
+    training clips split on it, docs/model.md "Stop 31")."""
     from moma_rt.baseline import retarget_copy
-    from moma_rt.evaluation.p1_cross_skeleton import _p1_spine, p1_bone_ends, p1_removed_joints
+    from moma_rt.evaluation.p1_cross_skeleton import P1_VARIANTS, p1_bone_ends, p1_removed_joints
     from moma_rt.motion import remove_joints
     from moma_rt.slots import SlotMapping
 
-    soldier = ("characters", "mixamo", "Soldier.glb")
-    character = _load("character", soldier)
+    path = ("characters", "mixamo", clip[0])
+    character = _load("character", path)
     retargeter = Retargeter(default_model, threads=1)
-    full = _load("motion", soldier, "Run").resample(retargeter.session.fps).slice(0, 60)
+    full = _load("motion", path, clip[1]).resample(retargeter.session.fps).slice(0, 60)
     rig = canonical_rig(full.skeleton, motion=full)
-    removed = p1_removed_joints(rig, _p1_spine)
+    removed = p1_removed_joints(rig, P1_VARIANTS[pattern])
     poor = remove_joints(full, [full.skeleton.names[j] for j in removed], end_sites=True)
     kept = [full.skeleton.names.index(n) for n in poor.skeleton.names]
     oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
@@ -796,4 +807,8 @@ def test_spine_links_a_source_lacks_are_better_than_copy_on_a_real_run(default_m
 
     moma = errors(retargeter.retarget(poor, character, optimize=False, source_mapping=oracle).motion)
     copy = errors(retarget_copy(poor, character, source_rig=poor_rig, target_rig=rig))
-    assert moma[0] < 0.3 * copy[0] and moma[1] < 0.75 * copy[1], (moma, copy)
+    if pattern == "spine links":
+        assert moma[0] < 0.3 * copy[0] and moma[1] < 0.75 * copy[1], (moma, copy)
+    else:
+        assert moma[0] < 1e-12 and copy[0] < 1e-12  # the neck's own position follows spine2
+        assert moma[1] < 0.75 * copy[1], (moma, copy)

@@ -27,7 +27,7 @@ from .. import quat
 from ..paths import data_dir
 from ..slots import default_slots
 from ..fills import (FINGER_COUPLING_RIDGE, coupling_from_json, coupling_to_json, fit_finger_coupling,
-                     mean_local_rotations, served_as_fill, served_at_rest, served_between,
+                     mean_local_rotations, rest_under_parent, served_as_fill, served_at_rest, served_between,
                      spine_links_between, whole_fingers)
 from .batches import Batch, MaskConfig, Sampler
 from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
@@ -143,20 +143,21 @@ def served(pred: torch.Tensor, batch: dict[str, torch.Tensor], gaps: bool = Fals
         given = given | torch.from_numpy(served_as_fill(seen.numpy(), slots, target))
     out = torch.where(given.unsqueeze(-1), batch["rotations"], pred)
     if fill:
+        given_rotations = batch["rotations"].detach().numpy()
+        target_rest = batch.get("target_rest")
+        target_rest = None if target_rest is None else target_rest.unsqueeze(1).numpy()  # (B, 1, S, 4)
         # A neck the window never has (between a spine2 and head it has) is served at rest under its served
-        # parent (fills.served_at_rest).
-        rest = torch.from_numpy(served_at_rest(seen.numpy(), slots)).unsqueeze(-1)
-        out = torch.where(rest, out[:, :, torch.from_numpy(slots.parents.clip(min=0))], out)
-        # Spine links it never has, between a spine and neck it has, as the runtime serves them
-        # (fills.spine_links_between, about the target's rest curve); from the given rotations only, so no
-        # gradient is lost.
-        between = served_between(seen.numpy(), slots, target)
-        if between.any():
-            rest = batch.get("target_rest")
-            rest = None if rest is None else rest.unsqueeze(1).numpy()  # (B, 1, S, 4)
-            slerped = spine_links_between(batch["rotations"].detach().numpy(), seen.numpy(), slots, target, rest)
-            out = torch.where(torch.from_numpy(between).unsqueeze(-1),
-                              torch.from_numpy(slerped).to(out.dtype), out)
+        # parent (fills.served_at_rest, fills.rest_under_parent), and spine links it never has, between a
+        # spine and neck it has, as the runtime serves them (fills.spine_links_between); both about the
+        # target's rest and from the given rotations only (their neighbours are given), so no gradient is lost.
+        for served_here, values in (
+                (served_at_rest(seen.numpy(), slots),
+                 lambda m: rest_under_parent(given_rotations, m, slots, target_rest)),
+                (served_between(seen.numpy(), slots, target),
+                 lambda m: spine_links_between(given_rotations, seen.numpy(), slots, target, target_rest))):
+            if served_here.any():
+                out = torch.where(torch.from_numpy(served_here).unsqueeze(-1),
+                                  torch.from_numpy(values(served_here)).to(out.dtype), out)
     return out
 
 

@@ -15,7 +15,8 @@ import numpy as np
 
 from .. import features, quat
 from ..features import WindowPlan
-from ..fills import chain_fill, heuristic_fill, served_as_fill, served_at_rest, spine_links_between
+from ..fills import (chain_fill, heuristic_fill, rest_under_parent, served_as_fill, served_at_rest,
+                     spine_links_between)
 from .session import ModelSession
 
 FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
@@ -34,7 +35,7 @@ MIRROR = False
 # spine and neck it has, on a target with both, those two are estimated from those and the clavicles, about the
 # target's rest curve (fills.served_between, fills.spine_links_between).
 # A neck the source never has, between a spine2 and a head it has, is served at rest under its served parent
-# (fills.served_at_rest), as a copy retarget does.
+# (fills.served_at_rest), about the target rig's own rest (fills.rest_under_parent).
 FILL_UNSUPPORTED_LEAVES = True
 
 
@@ -65,7 +66,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             feet, toes), are served as the heuristic fill around their served neighbours; spine1 and spine2
             it never observes, between a spine and neck it does, from those and the clavicles
             (``fills.served_between``, ``fills.spine_links_between``); and a neck it never observes (between an observed spine2 and head) at
-            rest under its served parent (``fills.served_at_rest``) (None: ``FILL_UNSUPPORTED_LEAVES``).
+            its rig's rest under its served parent (``fills.served_at_rest``, ``fills.rest_under_parent``) (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
@@ -80,8 +81,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             None.
         target_rest: the target's rest pose as slot rotations, in the frames served slots go out in
             (``CanonicalRig.rest_slot_rotations`` of the paired target): spine links served between the spine
-            and neck keep the rig's rest curve (``fills.spine_links_between``). (S, 4), or None: the canonical
-            T-pose.
+            and neck, and a neck served at rest, keep the rig's rest curve (``fills.spine_links_between``,
+            ``fills.rest_under_parent``). (S, 4), or None: the canonical T-pose.
 
     Returns:
         (T, S, 4) float64 unit quaternions, heading restored.
@@ -210,8 +211,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             if served_as_input is not observed:
                 gap = served_as_input[sl] & ~observed[sl]
                 pred[gap] = clip_fill[sl][gap]
-            for r in rest:
-                pred[:, r] = pred[:, slots.parents[r]]
+            if rest.size:
+                pred = rest_under_parent(pred, served_at_rest(between_seen, slots), slots, target_rest)
             if between_seen is not None:
                 pred = spine_links_between(pred, between_seen, slots, target_has, target_rest)
             if leaves is not None:
