@@ -13,7 +13,10 @@ B is dynamic; W is dynamic up to ``window``. Metadata (``metadata_props``, all s
 below; the runtime refuses a model whose ``contract_version`` it does not know. Contract 2 (model v2) adds
 ``moma.mean_local``, the fill's per-slot mean local rotations, and ``moma.flops_per_frame``; a contract-2
 model may carry ``moma.finger_coupling``, the fill's fitted relation between finger links
-(``moma_rt.fills.fit_finger_coupling``; without it the fill copies half the parent link's bend).
+(``moma_rt.fills.fit_finger_coupling``; without it the fill copies half the parent link's bend), and
+``moma.rest_deviation``, the training clips' mean local rotations about each rig's own rest
+(``moma_rt.fills.rest_deviation_rotations``; fingers a source lacks are served from it about the target's rest;
+without it, from ``moma.mean_local``).
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ KEY_FEATURES = "moma.features"      # feature convention: "canonical-heading-fre
 KEY_MEAN_LOCAL = "moma.mean_local"  # contract 2: JSON (S, 4), the fill's mean local rotation per slot
 KEY_FLOPS = "moma.flops_per_frame"  # floating-point operations (2 x multiply-adds) per output frame
 KEY_FINGER_COUPLING = "moma.finger_coupling"  # optional: JSON {"index3_l<index1_l": (4, 3)}, the fill's coupling
+KEY_REST_DEVIATION = "moma.rest_deviation"  # optional: JSON (S, 4), mean local rotation about each rig's rest
 
 FEATURES = "canonical-heading-free-v1"
 REQUIRED_KEYS = (KEY_CONTRACT, KEY_SLOTS, KEY_WINDOW, KEY_FPS, KEY_QUAT_ORDER, KEY_ATTENTION, KEY_FEATURES)
@@ -66,6 +70,7 @@ class ModelInfo:
     mean_local: tuple | None = None  # contract 2: (S, 4) nested tuples; None: contract 1 (zeros in)
     flops_per_frame: float | None = None
     finger_coupling: dict | None = None  # {"slot<ancestor": (4, 3) nested lists}; None: rule 2 as written
+    rest_deviation: tuple | None = None  # (S, 4) nested tuples; None: absent fingers from mean_local
 
     @property
     def fills_input(self) -> bool:
@@ -76,6 +81,11 @@ class ModelInfo:
         import numpy as np
 
         return None if self.mean_local is None else np.asarray(self.mean_local, dtype=np.float64)
+
+    def rest_deviation_array(self):
+        import numpy as np
+
+        return None if self.rest_deviation is None else np.asarray(self.rest_deviation, dtype=np.float64)
 
     def coupling(self):
         """The fill's finger coupling keyed by slot indices (``moma_rt.fills.FingerCoupling``), or None."""
@@ -103,7 +113,9 @@ class ModelInfo:
              if self.mean_local is not None else {}) | (
             {KEY_FLOPS: repr(float(self.flops_per_frame))} if self.flops_per_frame is not None else {}) | (
             {KEY_FINGER_COUPLING: json.dumps(self.finger_coupling, separators=(",", ":"))}
-            if self.finger_coupling else {})
+            if self.finger_coupling else {}) | (
+            {KEY_REST_DEVIATION: json.dumps([[round(float(x), 8) for x in q] for q in self.rest_deviation])}
+            if self.rest_deviation is not None else {})
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], source: str = "model") -> "ModelInfo":
@@ -138,6 +150,11 @@ class ModelInfo:
                 from .fills import coupling_from_json
 
                 coupling_from_json(coupling, slots)  # a ValueError names the bad entry
+            deviation = None
+            if KEY_REST_DEVIATION in meta:
+                deviation = tuple(tuple(float(x) for x in q) for q in json.loads(meta[KEY_REST_DEVIATION]))
+                if len(deviation) != slots.num_slots or any(len(q) != 4 for q in deviation):
+                    raise ModelError(f"{KEY_REST_DEVIATION} is not one quaternion per slot", path=source)
         except ModelError:
             raise
         except (ValueError, json.JSONDecodeError) as exc:
@@ -147,4 +164,4 @@ class ModelInfo:
         if window < 1 or not fps > 0:
             raise ModelError(f"bad window {window} or fps {fps} in model metadata", path=source)
         return cls(version, slots, window, fps, meta[KEY_ATTENTION], meta.get(KEY_KEEP_OBSERVED, "1") == "1",
-                   training, mean_local, flops, coupling)
+                   training, mean_local, flops, coupling, deviation)

@@ -413,10 +413,12 @@ def served_at_rest(seen: np.ndarray, slots: SlotSet) -> np.ndarray:
 
 
 def rest_under_parent(rotations: np.ndarray, mask: np.ndarray, slots: SlotSet,
-                      target_rest: np.ndarray | None = None) -> np.ndarray:
+                      target_rest: np.ndarray | None = None, deviation: np.ndarray | None = None) -> np.ndarray:
     """``rotations`` with the slots of ``mask`` at rest under their parent slot: turned from the target's rest
     pose as their parent is, ``R_s = R_p P_p^-1 P_s`` (``P`` = ``target_rest``), so the rig's own rest bend
     between them is kept; with ``target_rest`` None the parent's canonical rotation (the canonical T-pose).
+    With ``deviation`` ((S, 4) local rotations, :func:`rest_deviation_rotations`), each slot turns that much
+    further from its rest: ``R_s = R_p P_p^-1 P_s D_s``, the training clips' mean pose about the target's rest.
     Slots are done parents first, so a chain of them follows its first served ancestor. On P1's neck, on the
     training clips with fingers (removed bones, the fill alone), the rig's rest against the T-pose: Mixamo/FBX
     7.58e-5 -> 7.08e-5, robots 1.698e-2 -> 1.669e-2 (better on all 26; docs/model.md, stop 31).
@@ -440,6 +442,8 @@ def rest_under_parent(rotations: np.ndarray, mask: np.ndarray, slots: SlotSet,
             continue
         held = q[..., p, :] if rest is None else \
             quat.mul(q[..., p, :], quat.mul(quat.conj(rest[..., p, :]), rest[..., i, :]))
+        if deviation is not None:
+            held = quat.mul(held, deviation[i])
         where = np.broadcast_to(mask[..., i], q.shape[:-2])
         q[..., i, :] = np.where(where[..., None], quat.normalize(held), q[..., i, :])
     return q
@@ -599,6 +603,38 @@ def heuristic_fill(rotations: np.ndarray, observed: np.ndarray, slots: SlotSet,
     obs = np.broadcast_to(np.asarray(observed, dtype=bool), q.shape[:-1])
     filled, seen = temporal_fill(q, obs)
     return quat.normalize(chain_fill(filled, seen, slots, fallback_local, coupling))
+
+
+def rest_deviation_rotations(clips, present, rests, slots: SlotSet) -> np.ndarray:
+    """Each slot's mean local rotation relative to its rig's own rest local rotation, over clips that have the
+    slot and its parent: ``mean_t (P_p^-1 P_s)^-1 R_p(t)^-1 R_s(t)``. The mean pose about each rig's rest,
+    where :func:`mean_local_rotations` is the mean pose about the canonical T-pose; fingers a source lacks
+    are served from it about the target's rest (:func:`rest_under_parent`). (S, 4)
+
+    Args:
+        clips: iterable of heading-free canonical slot rotations, each (T, S, 4).
+        present: iterable of the slots each clip has, each (S,) bool.
+        rests: iterable of each clip's rig's rest pose as slot rotations, each (S, 4)
+            (``CanonicalRig.rest_slot_rotations``).
+    Slots no clip has (and the hips) get the identity.
+    """
+    acc = np.zeros((slots.num_slots, 4))
+    parents = slots.parents
+    child = np.flatnonzero(parents >= 0)
+    for rot, has, rest in zip(clips, present, rests):
+        has = np.asarray(has, dtype=bool)
+        r = np.asarray(rot, dtype=np.float64)
+        rest = np.asarray(rest, dtype=np.float64)
+        rest_local = quat.mul(quat.conj(rest[parents[child]]), rest[child])
+        local = quat.mul(quat.conj(r[:, parents[child]]), r[:, child])
+        deviation = quat.standardize(quat.mul(quat.conj(rest_local)[None], local))
+        both = has[child] & has[parents[child]]
+        acc[child] += np.where(both[:, None], deviation.sum(axis=0), 0.0)
+    out = quat.identity((slots.num_slots,))
+    norm = np.linalg.norm(acc, axis=-1)
+    ok = norm > 0
+    out[ok] = acc[ok] / norm[ok, None]
+    return out
 
 
 def mean_local_rotations(clips, present, slots: SlotSet) -> np.ndarray:

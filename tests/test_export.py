@@ -433,6 +433,60 @@ def test_fit_finger_coupling_writes_the_training_clips_coupling_into_the_checkpo
     assert "finger_coupling" not in torch.load(ckpt, map_location="cpu", weights_only=False)
 
 
+def test_fit_rest_deviation_writes_the_mean_pose_about_each_rigs_rest_into_the_checkpoint(data, tmp_path):
+    """``moma-train --fit-rest-deviation``: the checkpoint gets the training clips' mean local rotations about
+    their own rigs' rest (fills.rest_deviation_rotations), the rest untouched; the export carries it into the
+    model's metadata, where the runtime reads it. Xbot's glTF clips stand for the data."""
+    from moma_rt import quat
+    from moma_rt.canonical import canonical_rig
+    from moma_rt.export.data import build_dataset, default_split
+    from moma_rt.export.train import main as train_main
+    from moma_rt.fills import rest_deviation_rotations
+    from moma_rt.io import load_character
+
+    small = tmp_path / "data"
+    rel = "characters/mixamo/Xbot.glb"
+    (small / rel).parent.mkdir(parents=True, exist_ok=True)
+    (small / rel).symlink_to(data / rel)
+    slots = default_slots()
+    ds = build_dataset(small, 30.0, default_split(), log=lambda *_: None)
+    clips = ds.train_clips()
+    xbot = load_character(small / rel)
+    rest = canonical_rig(xbot.skeleton, deform_joints=xbot).rest_slot_rotations
+    assert {c.rig_key for c in clips} == set(ds.rigs)  # one rig, its table's rest the character's own
+    np.testing.assert_allclose(next(iter(ds.rigs.values())).rest, rest, atol=1e-6)
+    want = rest_deviation_rotations([c.rotations for c in clips], [c.present for c in clips],
+                                    [rest] * len(clips), slots)
+    ckpt = tmp_path / "model.pt"
+    torch.save({"mean_local": [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, "split": default_split().to_dict(),
+                "config": {"fps": 30.0}, "step": 7, "model": {"w": torch.zeros(2)}}, ckpt)
+    assert train_main(["--fit-rest-deviation", str(ckpt), "--data", str(small)]) == 0
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    np.testing.assert_allclose(np.asarray(ck["rest_deviation"]), want, atol=1e-5)
+    assert ck["step"] == 7 and torch.equal(ck["model"]["w"], torch.zeros(2))
+    finger = np.array([k == "finger" for k in slots.kinds])
+    assert quat.angle(np.asarray(ck["rest_deviation"])[finger]).max() > 0.05  # Xbot's clips move the fingers
+
+
+def test_export_carries_the_checkpoints_rest_deviation_into_the_metadata(tiny_run, tmp_path):
+    import onnx
+
+    from moma_rt import quat
+    from moma_rt.export.onnx import export_onnx
+
+    _, ckpt = tiny_run
+    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert len(ck["rest_deviation"]) == 62  # a training run fits it on its clips
+    deviation = quat.normalize(quat.identity((62,)) + 0.1 * np.random.default_rng(1).normal(size=(62, 4)))
+    ck["rest_deviation"] = deviation.tolist()
+    path = tmp_path / "dev.pt"
+    torch.save(ck, path)
+    out = tmp_path / "dev.onnx"
+    export_onnx(path, out, log=lambda *_: None)
+    info = ModelInfo.from_metadata({p.key: p.value for p in onnx.load(str(out)).metadata_props})
+    np.testing.assert_allclose(info.rest_deviation_array(), deviation, atol=1e-7)
+
+
 def test_a_config_with_finger_coupling_trains_on_it_and_keeps_it_in_the_checkpoint(data, tmp_path):
     """``finger_coupling: true``: the run fits the coupling on its training clips (with its mean pose) at the
     start, its batches are filled with it, and the checkpoint keeps it for the export. Xbot's glTF clips
@@ -516,3 +570,9 @@ def test_the_shipped_checkpoint_holds_the_fill_statistic_of_the_current_frames(d
     for key, m in coupling.items():
         np.testing.assert_allclose(ck["finger_coupling"][key], m, atol=1e-6)
         np.testing.assert_allclose(ModelInfo.from_metadata(meta).finger_coupling[key], m, atol=1e-6)
+    # And the mean pose about each rig's own rest (stop 31), in both files.
+    from moma_rt.export.train import _rest_deviation
+
+    deviation = _rest_deviation(ds, clips, default_slots())
+    np.testing.assert_allclose(np.asarray(ck["rest_deviation"]), deviation, atol=1e-6)
+    np.testing.assert_allclose(ModelInfo.from_metadata(meta).rest_deviation_array(), deviation, atol=1e-6)

@@ -722,3 +722,41 @@ def test_rest_under_parent_keeps_the_rigs_rest_bend_to_the_parent():
     np.testing.assert_allclose(canonical[:, neck], given[0, :, spine2])
     assert quat.angle(quat.mul(quat.conj(canonical[:, neck]), truth[0, :, neck])).min() > 1e-3
     assert rest_under_parent(given, np.zeros(S, dtype=bool), SLOTS, rest) is given
+
+
+def test_rest_deviation_is_the_mean_pose_about_each_rigs_own_rest():
+    """Two rigs with different rest poses, each clip turning every slot by the same local deviation from its
+    rig's rest: the fitted deviation is that deviation exactly (the canonical mean pose is not: it mixes the
+    two rests); slots no clip has keep the identity. Serving it about a third rig's rest
+    (rest_under_parent with the deviation) gives that rig's rest bend times the deviation."""
+    from moma_rt.fills import mean_local_rotations, rest_deviation_rotations, rest_under_parent
+    rng = np.random.default_rng(31)
+    parents = SLOTS.parents
+    deviation = quat.normalize(quat.identity((S,)) + 0.2 * rng.normal(size=(S, 4)))
+    present = np.ones(S, dtype=bool)
+    present[idx("tail1") if "tail1" in SLOTS.names else idx("eye_l")] = False
+    clips, rests = [], []
+    for seed in (1, 2):
+        rest = quat.normalize(quat.identity((S,)) + 0.3 * np.random.default_rng(seed).normal(size=(S, 4)))
+        rot = np.empty((4, S, 4))
+        rot[:, 0] = quat.normalize(rng.normal(size=(4, 4)))
+        for s in range(1, S):  # parents come first
+            rest_local = quat.mul(quat.conj(rest[parents[s]]), rest[s])
+            rot[:, s] = quat.mul(rot[:, parents[s]], quat.mul(rest_local, deviation[s]))
+        clips.append(rot)
+        rests.append(rest)
+    fitted = rest_deviation_rotations(clips, [present, present], rests, SLOTS)
+    has = present & present[np.maximum(parents, 0)] & (parents >= 0)
+    np.testing.assert_allclose(quat.standardize(fitted[has]), quat.standardize(deviation[has]), atol=1e-10)
+    np.testing.assert_array_equal(fitted[~has], quat.identity((int((~has).sum()),)))
+    canonical = mean_local_rotations(clips, [present, present], SLOTS)
+    assert quat.angle(quat.mul(quat.conj(canonical[has]), fitted[has])).max() > 0.05
+    target = quat.normalize(quat.identity((S,)) + 0.3 * rng.normal(size=(S, 4)))
+    given = quat.normalize(rng.normal(size=(3, S, 4)))
+    mask = np.zeros(S, dtype=bool)
+    mask[[idx("index1_l"), idx("index2_l")]] = True
+    out = rest_under_parent(given, mask, SLOTS, target, fitted)
+    for name in ("index1_l", "index2_l"):
+        i, p = idx(name), parents[idx(name)]
+        want = quat.mul(out[:, p], quat.mul(quat.mul(quat.conj(target[p]), target[i]), fitted[i]))
+        np.testing.assert_allclose(quat.standardize(out[:, i]), quat.standardize(want), atol=1e-12)

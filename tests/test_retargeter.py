@@ -586,9 +586,10 @@ def test_test_time_mirroring_averages_the_mirrored_prediction():
 class _TurningModel:
     """A contract-2 stand-in: every slot it returns is its input turned by ``angle`` about its own +x."""
 
-    def __init__(self, window: int, angle: float, mean_local: np.ndarray):
+    def __init__(self, window: int, angle: float, mean_local: np.ndarray, rest_deviation: np.ndarray | None = None):
         self.window, self.angle = window, angle
-        self.info = SimpleNamespace(slots=default_slots(), fills_input=True, mean_local_array=lambda: mean_local, coupling=lambda: None)
+        self.info = SimpleNamespace(slots=default_slots(), fills_input=True, mean_local_array=lambda: mean_local,
+                                    coupling=lambda: None, rest_deviation_array=lambda: rest_deviation)
 
     def run(self, rotations, source_mask, target_static):
         turn = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), self.angle)
@@ -640,6 +641,24 @@ def test_finger_links_the_source_lacks_get_the_mean_pose_not_the_network():
     network = predict_slot_rotations(model, rot, observed, np.zeros((s, 4)), smooth_frames=0, fill_leaves=False)
     i = slots.index("index2_l")
     assert np.min(quat.angle(quat.mul(quat.conj(network[:, i]), out[:, i]))) > 0.1
+    # A model with the mean pose about each rig's rest (moma.rest_deviation), given the target's rest: the
+    # hand it has no finger of gets that, about the target's rest; the right hand's links keep their fill.
+    deviation = quat.normalize(quat.identity((s,)) + 0.2 * rng.normal(size=(s, 4)))
+    target_rest = quat.normalize(quat.identity((s,)) + 0.2 * rng.normal(size=(s, 4)))
+    static = np.zeros((s, 4))
+    static[:, 3] = 1.0  # a target with every slot (the rule serves only slots the target has)
+    about_rest = predict_slot_rotations(_TurningModel(16, 0.5, mean_local, deviation), rot, observed,
+                                        static, smooth_frames=0, target_rest=target_rest)
+    free_rest = features.remove_heading(about_rest, yaw)
+    for name in ("index1_l", "index3_l", "thumb2_l"):
+        i = slots.index(name)
+        p = int(slots.parents[i])
+        local = quat.mul(quat.mul(quat.conj(target_rest[p]), target_rest[i]), deviation[i])
+        np.testing.assert_allclose(quat.standardize(free_rest[:, i]),
+                                   quat.standardize(quat.mul(free_rest[:, p], np.broadcast_to(local, (t, 4)))),
+                                   atol=1e-6)
+    right = [slots.index(n) for n in ("thumb1_r", "middle2_r", "index1_r")]
+    np.testing.assert_allclose(about_rest[:, right], out[:, right], atol=1e-6)
 
 
 def test_toes_the_source_lacks_get_the_fill_not_the_network():

@@ -11,7 +11,7 @@ import pytest
 
 from moma_rt import ModelError, MomaError, quat
 from moma_rt.contract import (INPUT_SOURCE_MASK, KEY_CONTRACT, KEY_FEATURES, KEY_FINGER_COUPLING, KEY_FPS,
-                              KEY_QUAT_ORDER, KEY_SLOTS, KEY_TRAINING, KEY_WINDOW, REQUIRED_KEYS)
+                              KEY_QUAT_ORDER, KEY_REST_DEVIATION, KEY_SLOTS, KEY_TRAINING, KEY_WINDOW, REQUIRED_KEYS)
 from moma_rt.runtime.session import ModelSession, default_threads
 from moma_rt.slots import default_slots
 from tests.runtime_fixtures import tiny_checkpoint, tiny_model  # noqa: F401  (fixtures)
@@ -81,6 +81,8 @@ def _drop_last_slot(proto, meta):
         row["aim"] = [a for a in row.get("aim", []) if a != gone]
         row["twist"] = [t for t in row.get("twist", []) if gone not in t[1:4]]
     meta[KEY_SLOTS] = json.dumps(doc)
+    if KEY_REST_DEVIATION in meta:  # one quaternion per slot of the model's own list
+        meta[KEY_REST_DEVIATION] = json.dumps(json.loads(meta[KEY_REST_DEVIATION])[:-1])
 
 
 def _rename_slot(proto, meta):
@@ -117,6 +119,9 @@ BROKEN = {
         {"index9_l<index1_l": [[0.0] * 3] * 4})}), "finger coupling 'index9_l<index1_l'"),
     "coupling-bad-matrix": (lambda p, m: m.update({KEY_FINGER_COUPLING: json.dumps(
         {"index2_l<index1_l": [[0.0] * 3] * 2})}), "4 x 3 matrix"),
+    "rest-deviation-json": (lambda p, m: m.update({KEY_REST_DEVIATION: "[[1, 0"}), "malformed model metadata"),
+    "rest-deviation-61": (lambda p, m: m.update({KEY_REST_DEVIATION: json.dumps([[1.0, 0.0, 0.0, 0.0]] * 61)}),
+                          "not one quaternion per slot"),
 }
 
 

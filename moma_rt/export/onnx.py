@@ -108,11 +108,12 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, data: Path | None = 
     if residual:  # a checkpoint without one (made by hand) fills with the rest pose
         mean_local = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
     coupling = ck.get("finger_coupling") if residual else None
+    deviation = ck.get("rest_deviation") if residual else None
     flops = flops_per_frame(model, slots)
     info = ModelInfo(CONTRACT_VERSION if residual else "1", slots, cfg.window, float(ck["config"].get("fps", 30.0)),
                      cfg.attention, bool(ck.get("keep_observed", True)), training,
                      None if mean_local is None else tuple(map(tuple, mean_local.tolist())), flops,
-                     coupling or None)
+                     coupling or None, None if deviation is None else tuple(map(tuple, deviation)))
     feeds, kind = parity_windows(cfg.window, slots, data=data, mean_local=mean_local, fill=residual,
                                  coupling=info.coupling())
     example = tuple(torch.from_numpy(feeds[k][:2]) for k in INPUT_NAMES)

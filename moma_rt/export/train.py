@@ -27,8 +27,8 @@ from .. import quat
 from ..paths import data_dir
 from ..slots import default_slots
 from ..fills import (FINGER_COUPLING_RIDGE, coupling_from_json, coupling_to_json, fit_finger_coupling,
-                     mean_local_rotations, rest_under_parent, served_as_fill, served_at_rest, served_between,
-                     spine_links_between, whole_fingers)
+                     mean_local_rotations, rest_deviation_rotations, rest_under_parent, served_as_fill,
+                     served_at_rest, served_between, spine_links_between, whole_fingers)
 from .batches import Batch, MaskConfig, Sampler
 from .data import Dataset, Split, build_dataset, default_split, load_dataset, save_dataset
 from .model import MaskedPoseAutoencoder, ModelConfig
@@ -246,6 +246,8 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
     # the model so the runtime fills the same way.
     train_clips = ds.train_clips()
     mean_local = mean_local_rotations([c.rotations for c in train_clips], [c.present for c in train_clips], slots)
+    # The same mean pose about each rig's own rest: fingers a source lacks are served from it (runtime only).
+    rest_deviation = _rest_deviation(ds, train_clips, slots)
     coupling = None
     if cfg.finger_coupling:
         coupling = fit_finger_coupling([c.rotations for c in train_clips], [c.present for c in train_clips],
@@ -311,6 +313,7 @@ def train(cfg: TrainConfig, out: Path, data: Path | None = None, log=print, max_
                 "data_summary": summary, "split": ds.split.to_dict(), "best_validation": best,
                 "mean_local": mean_local.tolist(), "sampler_state": batches.state,
                 "finger_coupling": None if coupling is None else coupling_to_json(coupling, slots),
+                "rest_deviation": rest_deviation.tolist(),
                 "validation": val, "train_seconds": budget_minutes() * 60.0, "init_from": lineage,
                 "wall_seconds": time.time() - start}
         tmp = path.with_suffix(".tmp")
@@ -431,12 +434,20 @@ def load_checkpoint(path: str | Path) -> tuple[MaskedPoseAutoencoder, dict]:
     return model, ck
 
 
-def _checkpoint_and_training_clips(checkpoint: Path, data: Path) -> tuple[dict, list]:
-    """A checkpoint and the training clips of its own split, read from ``data`` under today's frames."""
+def _checkpoint_and_training_clips(checkpoint: Path, data: Path) -> tuple[dict, list, Dataset]:
+    """A checkpoint, the training clips of its own split and their dataset, read from ``data`` under today's
+    frames."""
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
     split = Split.from_dict(ck["split"]) if ck.get("split") else default_split()
     ds = build_dataset(data, float(ck.get("config", {}).get("fps", 30.0)), split, log=lambda *_: None)
-    return ck, ds.train_clips()
+    return ck, ds.train_clips(), ds
+
+
+def _rest_deviation(ds: Dataset, clips: list, slots) -> np.ndarray:
+    """``fills.rest_deviation_rotations`` of ``clips``, each about its own rig's rest pose. (S, 4)"""
+    identity = quat.identity((slots.num_slots,))
+    rests = [ds.rigs[c.rig_key].rest if c.rig_key in ds.rigs else identity for c in clips]
+    return rest_deviation_rotations([c.rotations for c in clips], [c.present for c in clips], rests, slots)
 
 
 def _write_checkpoint(ck: dict, checkpoint: Path) -> None:
@@ -454,7 +465,7 @@ def refresh_mean_local(checkpoint: Path, data: Path, log=print) -> np.ndarray:
     bones that end in an end site turned the head's mean by 10 degrees and the feet's by 8) leaves the stored
     one describing frames the runtime no longer builds. The training clips are those of the checkpoint's own
     split; the angle each slot's mean moved is logged and kept in ``mean_local_refreshed``."""
-    ck, clips = _checkpoint_and_training_clips(checkpoint, data)
+    ck, clips, _ = _checkpoint_and_training_clips(checkpoint, data)
     slots = default_slots()
     mean_local = mean_local_rotations([c.rotations for c in clips], [c.present for c in clips], slots)
     old = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
@@ -478,7 +489,7 @@ def add_finger_coupling(checkpoint: Path, data: Path, log=print) -> dict:
 
     Like the mean pose, the coupling is a statistic of the training data the fill reads, not a weight; a
     model trained without it gets it here (stop 29: the shipped weights, docs/model.md)."""
-    ck, clips = _checkpoint_and_training_clips(checkpoint, data)
+    ck, clips, _ = _checkpoint_and_training_clips(checkpoint, data)
     slots = default_slots()
     mean_local = np.asarray(ck.get("mean_local") or [[1.0, 0.0, 0.0, 0.0]] * slots.num_slots, dtype=np.float64)
     coupling = fit_finger_coupling([c.rotations for c in clips], [c.present for c in clips], slots, mean_local)
@@ -492,6 +503,20 @@ def add_finger_coupling(checkpoint: Path, data: Path, log=print) -> dict:
     log(f"fitted the finger coupling of {checkpoint}: {len(stored)} link pairs from {len(fingers)} training "
         f"clips with fingers")
     return stored
+
+
+def add_rest_deviation(checkpoint: Path, data: Path, log=print) -> np.ndarray:
+    """Fit the fill's mean pose about each rig's own rest (``fills.rest_deviation_rotations``) on the training
+    clips of a checkpoint's own split and write the checkpoint back (atomically); the weights are untouched.
+    -> (S, 4). A statistic of the training data, like ``mean_local`` (stop 31: the shipped weights)."""
+    ck, clips, ds = _checkpoint_and_training_clips(checkpoint, data)
+    slots = default_slots()
+    deviation = _rest_deviation(ds, clips, slots)
+    ck["rest_deviation"] = deviation.tolist()
+    ck["rest_deviation_fitted"] = {"train_clips": len(clips)}
+    _write_checkpoint(ck, checkpoint)
+    log(f"fitted the mean pose about each rig's rest of {checkpoint} on {len(clips)} training clips")
+    return deviation
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -508,11 +533,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fit-finger-coupling", metavar="CHECKPOINT", default=None,
                    help="no training: fit CHECKPOINT's fill coupling between finger links on its training clips "
                         "and write it back (weights untouched)")
+    p.add_argument("--fit-rest-deviation", metavar="CHECKPOINT", default=None,
+                   help="no training: fit CHECKPOINT's mean pose about each rig's own rest on its training clips "
+                        "and write it back (weights untouched)")
     args = p.parse_args(argv)
     from ..errors import MomaError
-    if args.refresh_mean_local or args.fit_finger_coupling:
+    if args.refresh_mean_local or args.fit_finger_coupling or args.fit_rest_deviation:
         data = Path(args.data) if args.data else data_dir()
-        checkpoint = Path(args.refresh_mean_local or args.fit_finger_coupling)
+        checkpoint = Path(args.refresh_mean_local or args.fit_finger_coupling or args.fit_rest_deviation)
         if not data.is_dir() or not checkpoint.is_file():
             missing = data if not data.is_dir() else checkpoint
             print(f"moma-train: {missing} not found", file=sys.stderr)
@@ -525,6 +553,8 @@ def main(argv: list[str] | None = None) -> int:
             except ValueError as exc:
                 print(f"moma-train: {exc}", file=sys.stderr)
                 return 2
+        if args.fit_rest_deviation:
+            add_rest_deviation(checkpoint, data)
         return 0
     try:
         cfg = TrainConfig.load(args.config)

@@ -16,7 +16,7 @@ import numpy as np
 from .. import features, quat
 from ..features import WindowPlan
 from ..fills import (chain_fill, heuristic_fill, rest_under_parent, served_as_fill, served_at_rest,
-                     spine_links_between)
+                     spine_links_between, unsupported_leaves)
 from .session import ModelSession
 
 FINISH_BLOCK = 1024  # frames per block when the cross-faded output is normalised and the heading restored
@@ -133,7 +133,7 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     if keep_observed and gaps == "interpolate" and clip_fill is not None:
         served_as_input = observed | observed.any(axis=0)[None]
     fill_leaves = FILL_UNSUPPORTED_LEAVES if fill_leaves is None else bool(fill_leaves)
-    leaves = between_seen = None
+    leaves = between_seen = hand_rest = deviation = None
     target_has = np.asarray(target_static)[:, 3] > 0
     rest = np.zeros(0, dtype=np.int64)
     if fill_leaves and keep_observed and session.info.fills_input:
@@ -142,6 +142,12 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
         rest = np.flatnonzero(served_at_rest(seen_anywhere, slots))  # parents come first in the slot order
         leaves = served_as_fill(seen_anywhere, slots, target_has)
         leaves = leaves if leaves.any() else None
+        # Fingers of a hand the source has none of: the training clips' mean pose about the target's own rest.
+        deviation = session.info.rest_deviation_array()
+        if deviation is not None and target_rest is not None:
+            fingers = unsupported_leaves(seen_anywhere, slots) & target_has & \
+                np.array([k == "finger" for k in slots.kinds])
+            hand_rest = fingers if fingers.any() else None
     plan = WindowPlan.for_clip(t, session.window, hop)
     length = plan.length
     static = np.broadcast_to(target_static.astype(np.float32), (batch_size, s, 4))
@@ -219,6 +225,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
                 # Rule 5 (a finger the source lacks takes a neighbour's bends) only here: the network's input
                 # keeps the fill it was trained on.
                 pred = quat.normalize(chain_fill(pred, ~leaves, slots, mean_local, coupling, neighbour_fingers=True))
+            if hand_rest is not None:
+                pred = rest_under_parent(pred, hand_rest, slots, target_rest, deviation)
         acc[sl] = features.add_heading(pred, yaw[sl])
     return acc
 
