@@ -457,6 +457,10 @@ SPINE_LINKS_CHEST = ("clavicle_l", "clavicle_r")
 # neck's excess, which ends past it (without both clavicles).
 SPINE_BEND_SHARES_CHEST = (0.5, 1.0)
 SPINE_BEND_SHARES_NECK = (1.0 / 3.0, 2.0 / 3.0)
+# Spine1 alone between a spine and spine2 the source has: this share of spine2's turn beyond the spine's (from
+# their rests); on the training clips with fingers better than the chain fill on 9 of 12 Mixamo/FBX clips and
+# all 26 robot clips (docs/model.md, stop 31).
+SPINE1_BETWEEN_SHARE = 0.5
 # Radians: below about this much turn of the neck beyond the spine its direction is mostly noise, and the bend
 # along it fades in as |n|^2 / (|n|^2 + soft^2) (on the training clips less jitter: 1.037 -> 1.025x the truth's).
 SPINE_BEND_SOFT = 0.1
@@ -466,7 +470,10 @@ def served_between(seen: np.ndarray, slots: SlotSet, target_present: np.ndarray 
     """Slots the runtime serves between the observed spine and neck (:func:`spine_links_between`: from those
     and the clavicles, about the target's rest curve): spine1 and spine2 when the source has neither in any
     frame but has the spine and the neck (P1's spine links; a rig with one spine joint), and the target has
-    both. The chain fill there (spine1 copying the spine's local bend, then spine2 between it and the neck through the
+    both; and spine1 alone when the source lacks it between a spine and spine2 it has (P1's distal links, a
+    Bandai source) and the target has it, half way between their turns from rest (since stop 31: the
+    network's spine1 there was worse than its input on most training clips, the input's chain fill worse
+    than this on 9 of 12 Mixamo/FBX and all 26 robot clips). The chain fill there (spine1 copying the spine's local bend, then spine2 between it and the neck through the
     mean pose) was worse on every training clip group, and on the robots (whose "spine" is a pelvis bent far
     from the hips) hundreds of times copy's error (docs/model.md, stop 30). A target with one of the two
     links keeps the chain fill, which puts it between the spine and neck through the mean pose (slightly
@@ -485,10 +492,14 @@ def served_between(seen: np.ndarray, slots: SlotSet, target_present: np.ndarray 
     if not set((below, above) + links) <= set(slots.names):
         return out
     idx = [slots.index(n) for n in links]
+    target = np.ones(seen.shape, dtype=bool) if target_present is None else np.asarray(target_present, dtype=bool)
     both = seen[..., slots.index(below)] & seen[..., slots.index(above)] & ~seen[..., idx].any(axis=-1)
-    if target_present is not None:
-        both = both & np.asarray(target_present, dtype=bool)[..., idx].all(axis=-1)
+    both = both & target[..., idx].all(axis=-1)
     out[..., idx] = both[..., None]
+    # Spine1 alone, between a spine and spine2 the source has (P1's distal links; a Bandai source).
+    first, second = idx
+    alone = seen[..., slots.index(below)] & seen[..., second] & ~seen[..., first] & target[..., first]
+    out[..., first] |= alone
     return out
 
 
@@ -498,6 +509,7 @@ def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     """``rotations`` with the slots of :func:`served_between` estimated from the spine, the neck and the
     clavicles around them.
 
+    Spine1 alone (spine2 seen) turns half way from the spine's turn to spine2's (``SPINE1_BETWEEN_SHARE``).
     Turns are world turns away from the target's own rest pose, ``Q = R P^-1`` (``P`` = ``target_rest``).
     With no bend of their own, spine1 and spine2 turn as the spine does (the rig's rest curve kept). Their
     bend is the part of the chest's turn beyond the spine's (the mean of the two clavicles') that lies along
@@ -538,6 +550,9 @@ def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
 
     neck = beyond(above)
     bend = neck[..., None, :] * np.array(SPINE_BEND_SHARES_NECK)[:, None]  # (..., T, 2, 3)
+    # Spine1 alone between a seen spine and spine2: half of spine2's turn beyond the spine's.
+    alone = np.broadcast_to(np.asarray(seen, dtype=bool)[..., slots.index(links[1])], q.shape[:-2])[..., None]
+    bend[..., 0, :] = np.where(alone, SPINE1_BETWEEN_SHARE * beyond(links[1]), bend[..., 0, :])
     if set(SPINE_LINKS_CHEST) <= set(slots.names):
         sides = [slots.index(n) for n in SPINE_LINKS_CHEST]
         has = np.asarray(seen, dtype=bool)[..., sides].all(axis=-1)
@@ -552,7 +567,8 @@ def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
             along = neck / np.maximum(size, 1e-12)
             shared = np.clip(np.sum(chest * along, axis=-1, keepdims=True), 0.0, size) * along
             shared = shared * (size ** 2 / (size ** 2 + SPINE_BEND_SOFT ** 2))
-            bend = np.where(has, shared[..., None, :] * np.array(SPINE_BEND_SHARES_CHEST)[:, None], bend)
+            chest_bend = shared[..., None, :] * np.array(SPINE_BEND_SHARES_CHEST)[:, None]
+            bend = np.where(has & ~alone[..., None], chest_bend, bend)
     for k, name in enumerate(links):
         i = slots.index(name)
         link = quat.mul(quat.mul(quat.from_rotvec(bend[..., k, :]), spine), rest[..., i, :])

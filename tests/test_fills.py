@@ -368,8 +368,9 @@ def test_served_as_fill_adds_the_finger_links_under_a_seen_one():
 
 def test_spine1_and_spine2_both_missing_are_served_between_the_spine_and_neck():
     """P1's spine links (spine1 and spine2 missing, spine and neck seen): both are served on the spine-to-neck
-    slerp (served_between), not as the chain fill; with the neck missing too they are the fill; spine1 or
-    spine2 missing alone (a Bandai skeleton) is neither, and a seen spine2 is the source's."""
+    slerp (served_between), not as the chain fill; with the neck missing too they are the fill; spine1
+    missing alone (a Bandai skeleton) is served between the spine and spine2 (since stop 31), on a target that
+    has it; spine2 missing alone is neither, and a seen spine2 is the source's."""
     from moma_rt.fills import served_as_fill, served_between
     from moma_rt.slots import default_slots
     slots = default_slots()
@@ -386,7 +387,32 @@ def test_spine1_and_spine2_both_missing_are_served_between_the_spine_and_neck():
     for alone in (i1, i2):
         one = body.copy()
         one[alone] = False
-        assert not served_as_fill(one, slots)[[i1, i2]].any() and not served_between(one, slots).any()
+        assert not served_as_fill(one, slots)[[i1, i2]].any()
+        assert list(np.flatnonzero(served_between(one, slots))) == ([i1] if alone == i1 else [])
+    one = body.copy()
+    one[i1] = False
+    no_spine1 = np.ones(len(body), dtype=bool)
+    no_spine1[i1] = False
+    assert not served_between(one, slots, no_spine1).any()
+
+
+def test_spine1_alone_is_served_half_way_between_the_spine_and_spine2_turns_from_rest():
+    """Spine1 missing, spine and spine2 seen: spine1 turns from its rest half way between the spine's turn and
+    spine2's (exact on a rig with a rest curve), whatever the neck and clavicles do, in a batch and alone."""
+    from moma_rt.fills import spine_links_between
+    rng = np.random.default_rng(41)
+    rest = quat.normalize(quat.identity((S,)) + 0.3 * rng.normal(size=(S, 4)))
+    rot = quat.normalize(rng.normal(size=(2, 5, S, 4)))
+    seen = np.ones((2, 1, S), dtype=bool)
+    seen[:, 0, idx("spine1")] = False
+    out = spine_links_between(rot, seen, SLOTS, target_rest=rest[None, None])
+    turn = quat.mul(rot, quat.conj(rest))
+    want = quat.mul(quat.slerp(turn[..., idx("spine"), :], turn[..., idx("spine2"), :], 0.5), rest[idx("spine1")])
+    np.testing.assert_allclose(quat.standardize(out[..., idx("spine1"), :]), quat.standardize(want), atol=1e-10)
+    others = np.ones(S, dtype=bool)
+    others[idx("spine1")] = False
+    np.testing.assert_array_equal(out[..., others, :], rot[..., others, :])
+    np.testing.assert_allclose(spine_links_between(rot[0], seen[0, 0], SLOTS, target_rest=rest), out[0])
 
 
 def test_spine_links_between_without_clavicles_are_a_third_and_two_thirds_of_the_way_from_spine_to_neck():

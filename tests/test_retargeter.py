@@ -256,7 +256,8 @@ class _DriftingModel:
     def __init__(self, window: int, drift: float):
         self.window, self.drift = window, drift
         # A contract-1 stand-in: zeros in unobserved tokens, no fill.
-        self.info = SimpleNamespace(slots=default_slots(), fills_input=False, mean_local_array=lambda: None, coupling=lambda: None)
+        self.info = SimpleNamespace(slots=default_slots(), fills_input=False, mean_local_array=lambda: None, coupling=lambda: None,
+                                rest_deviation_array=lambda: None)
 
     def run(self, rotations, source_mask, target_static):
         q = np.where(source_mask[..., None] > 0, rotations, np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32))
@@ -517,7 +518,8 @@ def test_per_frame_gaps_are_served_interpolated_and_absent_slots_by_the_network(
     static = np.zeros((slots.num_slots, 4))
     noisy = _ObservedNoiseModel(16, 0.0)
     noisy.run = lambda r, m, s: quat.normalize(np.random.default_rng(1).normal(size=r.shape)).astype(np.float32)
-    noisy.info = SimpleNamespace(slots=slots, fills_input=True, mean_local_array=lambda: None, coupling=lambda: None)
+    noisy.info = SimpleNamespace(slots=slots, fills_input=True, mean_local_array=lambda: None, coupling=lambda: None,
+                                rest_deviation_array=lambda: None)
     out = predict_slot_rotations(noisy, rot, observed, static, smooth_frames=0)
     yaw = features.heading(rot[:, slots.index("hips")])
     given = features.remove_heading(rot, yaw).astype(np.float32)
@@ -536,7 +538,8 @@ class _LeftHandedModel:
 
     def __init__(self, window: int, angle: float):
         self.window, self.angle = window, angle
-        self.info = SimpleNamespace(slots=default_slots(), fills_input=False, mean_local_array=lambda: None, coupling=lambda: None)
+        self.info = SimpleNamespace(slots=default_slots(), fills_input=False, mean_local_array=lambda: None, coupling=lambda: None,
+                                rest_deviation_array=lambda: None)
         self.hand = self.info.slots.index("hand_l")
         self.batches = []
 
