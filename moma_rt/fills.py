@@ -592,11 +592,11 @@ def served_as_fill(seen: np.ndarray, slots: SlotSet, target_present: np.ndarray 
     - spine2 above a missing spine1 (P1 spine links, removed bones: 2.09e-4 -> 1.32e-4 on the training
       clips, 2.10e-4 -> 1.46e-4 held out), and that spine1 too (stop 26: 5.11e-4 -> 2.02e-4 on the 12
       Mixamo and FBX training clips with fingers, where the network's spine1 was 1.86x its input, geometric
-      mean; whole-clip Table 4 on 57 training clips within 0.2%). A missing spine1 alone stays the
-      network's: its correction is what makes MoMa better than its input on the distal links.
+      mean; whole-clip Table 4 on 57 training clips within 0.2%).
 
-    Since stop 30 spine1 and spine2 between a seen spine and neck, on a target with both, are
-    :func:`served_between` instead; ``target_present`` (slots the target has, shaped like ``seen``; None:
+    Since stop 30 spine1 and spine2 between a seen spine and neck, on a target with both, and since stop 31
+    spine1 alone between a seen spine and spine2 (the network's until then), are :func:`served_between`
+    instead; ``target_present`` (slots the target has, shaped like ``seen``; None:
     every slot) says which. (..., S) bool -> (..., S) bool"""
     seen = np.asarray(seen, dtype=bool)
     listed = np.array([k == "finger" or n.startswith("toe") or n in FILL_WHEN_ABSENT
