@@ -36,9 +36,12 @@ CLASSES = ("isomorphic", "homeomorphic", "non-homeomorphic")
 # Every entry is held out by models/split_v1.json; a test checks that.
 DEFAULT_PLAN = {
     # P1: clips rich in joints (fingers) whose poorer copies are retargeted back onto their own rig.
+    # Since stop 31 every held-out clip with at least 10 finger slots (stop 11-30: the first five).
     "p1_clips": ["characters/mixamo/Xbot.glb#run", "characters/mixamo/Xbot.glb#agree",
                  "characters/mixamo/Soldier.glb#Walk", "characters/mixamo/Ybot.glb#talk",
-                 "fbx/amy_walk.fbx"],  # an FBX rig with fingers (65 joints), held out since stop 11
+                 "fbx/amy_walk.fbx",  # an FBX rig with fingers (65 joints), held out since stop 11
+                 "characters/mixamo/Ybot.glb#idle", "fbx/ue_roll_forward_inplace.fbx",
+                 "characters/quaternius/robot.glb#Robot_Dance", "characters/quaternius/RobotExpressive.glb#Wave"],
     # P2: the whole held-out split's real clips (patterns as the split writes them).
     "p2_clips": None,
     # P3: sources, each retargeted onto every P3 target; the targets are the held-out skinned characters.
