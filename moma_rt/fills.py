@@ -22,6 +22,8 @@ residual rotation on top of it, so an untrained network returns the fill itself.
 from __future__ import annotations
 
 
+import itertools
+
 import numpy as np
 
 from . import quat
@@ -473,9 +475,10 @@ def served_between(seen: np.ndarray, slots: SlotSet, target_present: np.ndarray 
     both; and spine1 alone when the source lacks it between a spine and spine2 it has (P1's distal links, a
     Bandai source) and the target has it, half way between their turns from rest (since stop 31: the
     network's spine1 there was worse than its input on most training clips, the input's chain fill worse
-    than this on 9 of 12 Mixamo/FBX and all 26 robot clips). The chain fill there (spine1 copying the spine's local bend, then spine2 between it and the neck through the
-    mean pose) was worse on every training clip group, and on the robots (whose "spine" is a pelvis bent far
-    from the hips) hundreds of times copy's error (docs/model.md, stop 30). A target with one of the two
+    than this on 9 of 12 Mixamo/FBX and all 26 robot clips). The chain fill there (spine1 copying the
+    spine's local bend, then spine2 between it and the neck through the mean pose) was worse on every
+    training clip group, and on the robots (whose "spine" is a pelvis bent far from the hips) hundreds of
+    times copy's error (docs/model.md, stop 30). A target with one of the two
     links keeps the chain fill, which puts it between the spine and neck through the mean pose (slightly
     better there on whole-clip masks of training clips).
 
@@ -552,7 +555,8 @@ def spine_links_between(rotations: np.ndarray, seen: np.ndarray, slots: SlotSet,
     bend = neck[..., None, :] * np.array(SPINE_BEND_SHARES_NECK)[:, None]  # (..., T, 2, 3)
     # Spine1 alone between a seen spine and spine2: half of spine2's turn beyond the spine's.
     alone = np.broadcast_to(np.asarray(seen, dtype=bool)[..., slots.index(links[1])], q.shape[:-2])[..., None]
-    bend[..., 0, :] = np.where(alone, SPINE1_BETWEEN_SHARE * beyond(links[1]), bend[..., 0, :])
+    if alone.any():
+        bend[..., 0, :] = np.where(alone, SPINE1_BETWEEN_SHARE * beyond(links[1]), bend[..., 0, :])
     if set(SPINE_LINKS_CHEST) <= set(slots.names):
         sides = [slots.index(n) for n in SPINE_LINKS_CHEST]
         has = np.asarray(seen, dtype=bool)[..., sides].all(axis=-1)
@@ -661,17 +665,5 @@ def mean_local_rotations(clips, present, slots: SlotSet) -> np.ndarray:
         present: iterable of the slots each clip has, each (S,) bool.
     Slots no clip has (and the hips) get the identity.
     """
-    acc = np.zeros((slots.num_slots, 4))
-    parents = slots.parents
-    child = np.flatnonzero(parents >= 0)
-    for rot, has in zip(clips, present):
-        has = np.asarray(has, dtype=bool)
-        r = np.asarray(rot, dtype=np.float64)
-        local = quat.standardize(quat.mul(quat.conj(r[:, parents[child]]), r[:, child]))
-        both = has[child] & has[parents[child]]
-        acc[child] += np.where(both[:, None], local.sum(axis=0), 0.0)
-    out = quat.identity((slots.num_slots,))
-    norm = np.linalg.norm(acc, axis=-1)
-    ok = norm > 0
-    out[ok] = acc[ok] / norm[ok, None]
-    return out
+    # The mean pose about the canonical T-pose: the same mean with every rig's rest at the identity.
+    return rest_deviation_rotations(clips, present, itertools.repeat(quat.identity((slots.num_slots,))), slots)

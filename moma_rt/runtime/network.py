@@ -65,8 +65,9 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             nowhere, and the other slots of ``fills.served_as_fill`` it never observes (finger links, head,
             feet, toes), are served as the heuristic fill around their served neighbours; spine1 and spine2
             it never observes, between a spine and neck it does, from those and the clavicles
-            (``fills.served_between``, ``fills.spine_links_between``); and a neck it never observes (between an observed spine2 and head) at
-            its rig's rest under its served parent (``fills.served_at_rest``, ``fills.rest_under_parent``) (None: ``FILL_UNSUPPORTED_LEAVES``).
+            (``fills.served_between``, ``fills.spine_links_between``); and a neck it never observes (between
+            an observed spine2 and head) at its rig's rest under its served parent (``fills.served_at_rest``,
+            ``fills.rest_under_parent``) (None: ``FILL_UNSUPPORTED_LEAVES``).
         batch_size: windows per onnxruntime call.
         hop: frames between window starts (default half a window).
         smooth_frames: sigma, in frames, of a Gaussian over time applied to the network's output before
@@ -135,11 +136,12 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
     fill_leaves = FILL_UNSUPPORTED_LEAVES if fill_leaves is None else bool(fill_leaves)
     leaves = between_seen = hand_rest = deviation = None
     target_has = np.asarray(target_static)[:, 3] > 0
-    rest = np.zeros(0, dtype=np.int64)
+    rest = None
     if fill_leaves and keep_observed and session.info.fills_input:
         seen_anywhere = observed if observed.ndim == 1 else observed.any(axis=0)
         between_seen = seen_anywhere
-        rest = np.flatnonzero(served_at_rest(seen_anywhere, slots))  # parents come first in the slot order
+        rest = served_at_rest(seen_anywhere, slots)
+        rest = rest if rest.any() else None
         leaves = served_as_fill(seen_anywhere, slots, target_has)
         leaves = leaves if leaves.any() else None
         # Fingers of a hand the source has none of: the training clips' mean pose about the target's own rest.
@@ -217,8 +219,8 @@ def predict_slot_rotations(session: ModelSession, slot_rotations: np.ndarray, ob
             if served_as_input is not observed:
                 gap = served_as_input[sl] & ~observed[sl]
                 pred[gap] = clip_fill[sl][gap]
-            if rest.size:
-                pred = rest_under_parent(pred, served_at_rest(between_seen, slots), slots, target_rest)
+            if rest is not None:
+                pred = rest_under_parent(pred, rest, slots, target_rest)
             if between_seen is not None:
                 pred = spine_links_between(pred, between_seen, slots, target_has, target_rest)
             if leaves is not None:
