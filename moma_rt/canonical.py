@@ -421,7 +421,14 @@ class _Builder:
             if k >= 0:
                 d = self.p0[k] - self.p0[j]
                 if np.linalg.norm(d) > 1e-4 * self.size:
-                    return d, self.P[a] - self.P[s]
+                    canon = self.P[a] - self.P[s]
+                    # Paired with a rig that lacks the aim, this bone is judged as that rig judges its tip
+                    # (below): a bone far from its canonical direction makes the slot a leaf on both, or the
+                    # two frames differ (the robot's thumb without thumb2: 97 degrees).
+                    if self.shared is not None and self.shared[s] and not self.shared[a] and self.standing \
+                            and _angle_deg(quat.rotate(self.facing, d), canon) > _TIP_LIMIT_DEG:
+                        return None
+                    return d, canon
         # No mapped aim: a single child joint or end site is the bone's tip. It lies where the slot's first
         # aim would (a BVH foot's end site where its toe would be: forward and down), or, for a slot with
         # none (a last finger link), continues the parent's bone.

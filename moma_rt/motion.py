@@ -154,6 +154,9 @@ def remove_joints(motion: Motion, names: list[str] | tuple[str, ...], end_sites:
     Kept joints keep their world rotations exactly; a joint whose parent was removed hangs from its nearest
     kept ancestor with the rest offset between them, so its position moves by what the removed joints'
     rotations moved it. This is how a poorer source skeleton (protocol P1) is made from a richer clip.
+    A clip that animates translations keeps them: a joint under a kept parent keeps its own, and a re-parented
+    joint's is the chain's translations composed through the removed joints' rest rotations (its rest offset
+    when nothing is animated), so only the removed joints' rotations are lost.
     With ``end_sites``, a removed joint whose parent is kept and whose whole subtree goes leaves an end site
     at its rest offset, as a BVH leaf keeps an ``End Site``: the kept joint's bone still has its tip.
     """
@@ -193,4 +196,19 @@ def remove_joints(motion: Motion, names: list[str] | tuple[str, ...], end_sites:
     par = np.array(parents)
     has = par >= 0
     local[:, has] = quat.mul(quat.conj(kw[:, par[has]]), kw[:, has])
-    return Motion(new_sk, quat.standardize(local), motion.root_positions.copy(), motion.fps, None, motion.name)
+    translations = None
+    if motion.translations is not None:
+        # Dropping them would move every kept joint whose translation is animated (UE's pelvis under a still
+        # root, FBX bones whose curves differ from the bind offsets) and make P1's poorer source differ from
+        # its truth in more than the removed joints.
+        given = motion.translations
+        translations = np.empty((motion.num_frames, len(keep), 3))
+        for i, j in enumerate(keep):
+            t = given[:, j]
+            r = int(sk.parents[j])
+            while r >= 0 and not kept[r]:
+                t = given[:, r] + quat.rotate(sk.rest_rotations[r], t)
+                r = int(sk.parents[r])
+            translations[:, i] = t
+    return Motion(new_sk, quat.standardize(local), motion.root_positions.copy(), motion.fps, translations,
+                  motion.name)

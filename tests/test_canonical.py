@@ -201,3 +201,89 @@ def test_a_rig_framed_from_its_motion_pairs_from_the_same_frames():
                                atol=1e-12)
     clavicle = rig.mapping.joint_for("clavicle_l")
     np.testing.assert_allclose(paired.canonical_rest[clavicle], rig.canonical_rest[clavicle])  # not shared
+
+
+def test_a_bone_far_from_its_canonical_direction_pairs_as_the_leaf_the_poorer_rig_makes_it(mixamo):
+    """The robot's thumb: its bone to thumb2 points far from the canonical thumb. A rig without thumb2 keeps
+    an end site there, which the tip rule finds implausible and makes thumb1 a leaf; paired with that rig,
+    the full rig judges the bone the same way, so a copied thumb keeps its world rotation (on the robot in
+    P1 every method's thumbs were 97 degrees off before stop 32). Here an index finger bent straight back."""
+    index2 = mixamo.names.index("mixamorig:LeftHandIndex2")
+    offsets = mixamo.rest_offsets.copy()
+    offsets[index2] = -offsets[index2]
+    bent = Skeleton(mixamo.names, mixamo.parents, offsets, mixamo.rest_rotations, mixamo.end_site_parents,
+                    mixamo.end_site_offsets)
+    clip, poor, oracle = _poorer(bent, ["mixamorig:LeftHandIndex2"])
+    lean, full = canonical_rig(poor.skeleton, oracle), canonical_rig(bent)
+    index1 = full.slots.index("index1_l")
+    # Each rig's own frames disagree (the full rig aims index1 at index2, the poorer one makes it a leaf) ...
+    own = quat.angle(quat.mul(quat.conj(full.canonical_rest[full.mapping.slot_joints[index1]]),
+                              lean.canonical_rest[lean.mapping.slot_joints[index1]]))
+    assert np.degrees(own) > 30.0
+    # ... and paired, every joint both rigs have keeps its world rotation, either way.
+    assert _worst_world_angle(poor, retarget_copy(poor, bent, source_mapping=oracle)) < 1e-6
+    assert _worst_world_angle(clip, retarget_copy(clip, poor.skeleton, target_mapping=oracle)) < 1e-6
+
+
+def test_robot_thumbs_keep_their_world_rotation_from_a_source_without_thumb2():
+    """The real case: the Quaternius robot's *Dance* without its second thumb links, copied back onto the
+    robot: Thumb.L and Thumb.R turn exactly as in the clip."""
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    clip = load_motion(real_path("characters", "quaternius", "robot.glb"), clip="Robot_Dance").slice(0, 40)
+    rig = canonical_rig(clip.skeleton, motion=clip)
+    gone = ["Thumb2.L", "Thumb2.R"]
+    poor = remove_joints(clip, gone, end_sites=True)
+    kept = [clip.skeleton.names.index(n) for n in poor.skeleton.names]
+    oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
+    out = retarget_copy(poor, clip.skeleton, source_rig=canonical_rig(poor.skeleton, oracle, motion=poor),
+                        target_rig=rig)
+    a, b = clip.fk()[0], out.fk()[0]
+    for name in ("Thumb.L", "Thumb.R"):
+        j = clip.skeleton.names.index(name)
+        assert np.degrees(quat.angle(quat.mul(quat.conj(a[:, j]), b[:, j])).max()) < 1e-4, name
+
+
+def test_remove_joints_keeps_animated_translations(mixamo):
+    """A clip that animates bone translations (UE's pelvis under a still root, FBX curves off the bind
+    offsets) keeps them on the poorer rig: joints with no removed ancestor keep their world positions
+    exactly, and with translations at the rest offsets the result is that of a clip without them."""
+    from moma_rt import Motion
+    from moma_rt.motion import remove_joints
+
+    rng = np.random.default_rng(5)
+    t, j = 5, mixamo.num_joints
+    rot = quat.normalize(np.tile(quat.identity(), (t, j, 1)) + 0.2 * rng.normal(size=(t, j, 4)))
+    root = np.tile([0.0, 1.0, 0.0], (t, 1))
+    moved = mixamo.rest_offsets[None] * (1.0 + 0.1 * rng.normal(size=(t, j, 1))) + 0.01 * rng.normal(size=(t, j, 3))
+    gone = ["mixamorig:Spine1", "mixamorig:LeftToe_End"]
+    clip = Motion(mixamo, rot, root, 30.0, moved)
+    poor = remove_joints(clip, gone, end_sites=True)
+    assert poor.translations is not None
+    below = mixamo.ancestor_matrix[[mixamo.names.index(n) for n in gone]].any(axis=0)
+    untouched = [n for k, n in enumerate(mixamo.names) if not below[k]]
+    wp, pp = clip.fk()[1], poor.fk()[1]
+    for n in untouched:
+        np.testing.assert_allclose(pp[:, poor.skeleton.names.index(n)], wp[:, mixamo.names.index(n)], atol=1e-12)
+    # Spine2 hangs from the spine through spine1's rest rotation and both animated translations.
+    s1, s2 = mixamo.names.index("mixamorig:Spine1"), mixamo.names.index("mixamorig:Spine2")
+    np.testing.assert_allclose(poor.translations[:, poor.skeleton.names.index("mixamorig:Spine2")],
+                               moved[:, s1] + quat.rotate(mixamo.rest_rotations[s1], moved[:, s2]), atol=1e-12)
+    at_rest = Motion(mixamo, rot, root, 30.0, np.broadcast_to(mixamo.rest_offsets, (t, j, 3)).copy())
+    plain = remove_joints(Motion(mixamo, rot, root, 30.0), gone, end_sites=True)
+    np.testing.assert_allclose(remove_joints(at_rest, gone, end_sites=True).fk()[1], plain.fk()[1], atol=1e-12)
+
+
+def test_ue_clip_without_spine_02_keeps_the_legs_where_they_were():
+    """The real case: UE's rifle jog animates the pelvis and most bones' translations; without spine_02 the
+    legs (no removed ancestor) stay exactly where the clip has them (0.15 m off before stop 32)."""
+    from moma_rt.motion import remove_joints
+
+    clip = load_motion(real_path("fbx", "ue_rifle_jog_fwd.fbx")).slice(0, 20)
+    assert clip.translations is not None
+    poor = remove_joints(clip, ["spine_02"], end_sites=True)
+    wp, pp = clip.fk()[1], poor.fk()[1]
+    for n in ("pelvis", "foot_l", "foot_r", "ball_r", "spine_01"):
+        np.testing.assert_allclose(pp[:, poor.skeleton.names.index(n)], wp[:, clip.skeleton.names.index(n)],
+                                   atol=1e-9, err_msg=n)
