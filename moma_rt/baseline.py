@@ -95,8 +95,8 @@ def retarget_copy(motion: Motion, target: Character | Skeleton | str | Path, *,
     tgt = src if same else (target_rig or canonical_rig(skeleton, target_mapping))
     # Rotations are copied in frames that agree on the slots both rigs have (a rig without spine1 measures
     # its spine to the neck, and so does the target's); sizes still come from each rig's own T-pose.
-    src_pair = src if same else paired_rig(src, tgt.present)
-    tgt_pair = tgt if same else paired_rig(tgt, src.present)
+    src_pair = src if same else paired_rig(src, tgt.present, tgt.rest_pose_leaves)
+    tgt_pair = tgt if same else paired_rig(tgt, src.present, src.rest_pose_leaves)
     world = motion.fk()
     rotations = src_pair.slot_rotations(motion, world)
     hips = src.hips_positions(motion, world)

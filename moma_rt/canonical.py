@@ -72,10 +72,20 @@ class CanonicalRig:
     # The clip frames the roll references came from (world rotations, positions), when they came from a
     # motion: paired_rig rebuilds the rig from them.
     reference_world: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    # Slots the rig has whose frame has no bone (no aim, no plausible single tip): they keep their rest
+    # relation to the parent. paired_rig makes the other rig's leaves leaves here too. (S,) bool
+    leaf_slots: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def skeleton(self) -> Skeleton:
         return self.mapping.skeleton
+
+    @property
+    def rest_pose_leaves(self) -> np.ndarray | None:
+        """``leaf_slots`` where the rest is a standing pose, else None: a leaf's rest relation to its parent
+        means a pose only then (Bandai's zero pose is none: its feet shared as leaves tilted the robot's
+        feet 60 degrees at every step). What :func:`paired_rig` takes as ``other_leaves``. (S,) bool"""
+        return self.leaf_slots if self.rest_plausible else None
 
     @property
     def slots(self):
@@ -316,19 +326,23 @@ def canonical_rig(skeleton: Skeleton, mapping: SlotMapping | None = None, motion
                   shared_slots)
 
 
-def _build(skeleton: Skeleton, mapping: SlotMapping, world, shared_slots) -> CanonicalRig:
-    """canonical_rig's work. ``world``: None, the reference frames, or a function giving them."""
+def _build(skeleton: Skeleton, mapping: SlotMapping, world, shared_slots, leaves_with=None) -> CanonicalRig:
+    """canonical_rig's work. ``world``: None, the reference frames, or a function giving them;
+    ``leaves_with``: shared slots to frame as leaves, as the other rig of the pair does, or None."""
     builder = _Builder(skeleton, mapping)
     plausible = builder.rest_is_plausible()
     builder.standing = plausible
     # After the standing check, which judges the rig's own frames.
     builder.shared = None if shared_slots is None else np.asarray(shared_slots, dtype=bool)
+    if leaves_with is not None and builder.shared is not None:
+        builder.leaves_with = np.asarray(leaves_with, dtype=bool) & builder.shared
     world = None if plausible or world is None else (world() if callable(world) else world)
     c = builder.build(world)
-    return CanonicalRig(mapping, c, builder.follow_slot, plausible, "motion" if world is not None else "rest", world)
+    return CanonicalRig(mapping, c, builder.follow_slot, plausible, "motion" if world is not None else "rest", world,
+                        builder.leaves)
 
 
-def paired_rig(rig: CanonicalRig, other_present: np.ndarray) -> CanonicalRig:
+def paired_rig(rig: CanonicalRig, other_present: np.ndarray, other_leaves: np.ndarray | None = None) -> CanonicalRig:
     """``rig`` with frames made to agree with the other rig of a retargeting pair, for the slots both have.
 
     A joint's frame aims at the first slot of its aim list that the rig has, and takes its roll from the
@@ -340,17 +354,32 @@ def paired_rig(rig: CanonicalRig, other_present: np.ndarray) -> CanonicalRig:
     slots the other rig has first, so both rigs give it the same frame (the same rotation on the same
     character). Slots only this rig has keep their own frames: the network predicts them in those.
 
+    A shared slot with none of its aims shared is framed by whatever each rig has below it. Where the other
+    rig makes it a leaf (a hand whose fingers are gone, a head with eyes but no head end, a thumb whose one
+    tip points far from a thumb), it is a leaf here too (``other_leaves``, when both rests are standing
+    poses), and a leaf keeps its rest
+    relation to its nearest shared ancestor rather than to a parent the other rig lacks (a head without its
+    neck). Otherwise one rig aims the joint at its bone and the other keeps it at rest, and the copy turns
+    it by the angle between them (P1 before stop 32: 6 degrees at Mixamo hands, 13 at the robot's head).
+
     Args:
         rig: one rig of the pair, as :func:`canonical_rig` built it.
         other_present: the slots the other rig has. (S,) bool
+        other_leaves: the other rig's ``rest_pose_leaves`` (as built, not paired), or None. Taken only where
+            this rig's rest is a standing pose too. (S,) bool
 
     Returns:
-        ``rig`` itself when the other rig has every slot it has (nothing to agree on), else a new rig.
+        ``rig`` itself when the other rig has every slot it has and no leaf it frames otherwise (nothing to
+        agree on), else a new rig.
     """
     shared = rig.present & np.asarray(other_present, dtype=bool)
-    if np.array_equal(shared, rig.present):
+    leaves = None if other_leaves is None or not rig.rest_plausible else \
+        np.asarray(other_leaves, dtype=bool) & shared
+    if leaves is not None and rig.leaf_slots is not None and not (leaves & ~rig.leaf_slots).any():
+        leaves = None
+    if np.array_equal(shared, rig.present) and leaves is None:
         return rig
-    return _build(rig.skeleton, rig.mapping, rig.reference_world, shared)
+    return _build(rig.skeleton, rig.mapping, rig.reference_world, shared, leaves)
 
 
 def frame_turns(paired: CanonicalRig, own: CanonicalRig) -> np.ndarray:
@@ -379,6 +408,10 @@ class _Builder:
         self.standing: bool | None = None
         # Slots the other rig of a pair has too (canonical_rig sets it), or None.
         self.shared: np.ndarray | None = None
+        # Shared slots the other rig frames as leaves (paired_rig sets it), or None.
+        self.leaves_with: np.ndarray | None = None
+        # Slots framed as leaves, filled in by build. (S,) bool
+        self.leaves = np.zeros(self.slots.num_slots, dtype=bool)
 
     def _shared_first(self, s: int, items: list, slots_of) -> list:
         """``items`` (aims or roll references of slot ``s``) with those whose slots the other rig has first."""
@@ -421,14 +454,7 @@ class _Builder:
             if k >= 0:
                 d = self.p0[k] - self.p0[j]
                 if np.linalg.norm(d) > 1e-4 * self.size:
-                    canon = self.P[a] - self.P[s]
-                    # Paired with a rig that lacks the aim, this bone is judged as that rig judges its tip
-                    # (below): a bone far from its canonical direction makes the slot a leaf on both, or the
-                    # two frames differ (the robot's thumb without thumb2: 97 degrees).
-                    if self.shared is not None and self.shared[s] and not self.shared[a] and self.standing \
-                            and _angle_deg(quat.rotate(self.facing, d), canon) > _TIP_LIMIT_DEG:
-                        return None
-                    return d, canon
+                    return d, self.P[a] - self.P[s]
         # No mapped aim: a single child joint or end site is the bone's tip. It lies where the slot's first
         # aim would (a BVH foot's end site where its toe would be: forward and down), or, for a slot with
         # none (a last finger link), continues the parent's bone.
@@ -515,6 +541,16 @@ class _Builder:
             return None
         return quat.rotate(self.w0[j], mean)
 
+    def _shared_ancestor(self, j: int) -> int:
+        """The nearest ancestor of joint ``j`` whose slot is shared, else its parent. (-1 for the root)"""
+        a = int(self.sk.parents[j])
+        while a >= 0:
+            s = self.mp.joint_slots[a]
+            if s >= 0 and self.shared[s]:
+                return a
+            a = int(self.sk.parents[a])
+        return int(self.sk.parents[j])
+
     def build(self, world) -> np.ndarray:
         sk = self.sk
         c = np.empty((sk.num_joints, 4))
@@ -531,11 +567,14 @@ class _Builder:
                 else:
                     c[j] = quat.mul(c[par], sk.rest_rotations[j])
                 continue
-            a = self.aim(s)
+            a = None if self.leaves_with is not None and self.leaves_with[s] else self.aim(s)
             r = self.reference(s, world)
             if a is None:
-                # A leaf slot (eyes, jaw, head end): keep its rest relation to the parent.
-                k = quat.mul(c[par], quat.conj(self.w0[par])) if par >= 0 else self.facing
+                # A leaf slot (eyes, jaw, head end): keep its rest relation to the parent; paired, to the
+                # nearest ancestor whose slot the other rig has too, as the other rig does.
+                self.leaves[s] = True
+                anchor = self._shared_ancestor(j) if self.shared is not None and self.shared[s] else par
+                k = quat.mul(c[anchor], quat.conj(self.w0[anchor])) if anchor >= 0 else self.facing
             elif r is None:
                 fallback = quat.rotate(quat.conj(self.facing), np.array([0.0, 0.0, 1.0]))
                 k = quat.align_frames(a[0], fallback, a[1], np.array([0.0, 0.0, 1.0]))

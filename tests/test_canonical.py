@@ -287,3 +287,71 @@ def test_ue_clip_without_spine_02_keeps_the_legs_where_they_were():
     for n in ("pelvis", "foot_l", "foot_r", "ball_r", "spine_01"):
         np.testing.assert_allclose(pp[:, poor.skeleton.names.index(n)], wp[:, clip.skeleton.names.index(n)],
                                    atol=1e-9, err_msg=n)
+
+
+P1_CLIPS = [("characters/mixamo/Soldier.glb", "Walk"), ("characters/mixamo/Xbot.glb", "run"),
+            ("fbx/ue_roll_forward_inplace.fbx", None), ("characters/quaternius/robot.glb", "Robot_Dance")]
+
+
+@pytest.mark.parametrize("path,clip", P1_CLIPS)
+def test_every_p1_pattern_copies_the_joints_both_rigs_have_exactly(path, clip):
+    """P1's poorer clips copied back onto their own full rig: every mapped joint both rigs have turns in the
+    world exactly as in the clip, for all four removal patterns. Before stop 32 a hand without its fingers
+    (6 degrees on Mixamo, 13 on UE), a head with eyes but no head end (Xbot, 10), a head without its neck
+    (the robot, 13) and the robot's thumbs without thumb2 (97) were copied in frames the two rigs made
+    differently, so every method in P1 carried that error."""
+    from moma_rt.evaluation.p1_cross_skeleton import P1_VARIANTS, p1_removed_joints
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    full = load_motion(real_path(*path.split("/")), clip=clip).slice(0, 30)
+    rig = canonical_rig(full.skeleton, motion=full)
+    sk = full.skeleton
+    for variant, drop in P1_VARIANTS.items():
+        removed = set(p1_removed_joints(rig, drop))
+        kept = [j for j in range(sk.num_joints) if j not in removed]
+        poor = remove_joints(full, [sk.names[j] for j in sorted(removed)], end_sites=True)
+        oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
+        out = retarget_copy(poor, sk, source_rig=canonical_rig(poor.skeleton, oracle, motion=poor), target_rig=rig)
+        a, b = full.fk()[0], out.fk()[0]
+        both = [j for j in kept if rig.mapping.joint_slots[j] >= 0]
+        worst = np.degrees(quat.angle(quat.mul(quat.conj(a[:, both]), b[:, both]))).max()
+        assert worst < 1e-3, (variant, sk.names[both[int(np.argmax(
+            np.degrees(quat.angle(quat.mul(quat.conj(a[:, both]), b[:, both]))).max(axis=0)))]], worst)
+
+
+def _stance_tilt(source_path, source_clip, target_path) -> float:
+    """Mean tilt, in degrees, of the target's feet from their rest orientation over the frames each foot is
+    lowest (a fifth of the clip): feet flat at rest should land flat."""
+    src = load_motion(real_path(*source_path.split("/")), clip=source_clip).slice(0, 200)
+    target = load_character(real_path(*target_path.split("/")))
+    out = retarget_copy(src, target)
+    rig = canonical_rig(target.skeleton)
+    w0 = target.skeleton.rest_pose[0]
+    wr, wp = out.fk()
+    tilts = []
+    for name in ("foot_l", "foot_r"):
+        j = rig.mapping.joint_for(name)
+        up = quat.rotate(quat.mul(wr[:, j], quat.conj(w0[j])), np.array([0.0, 1.0, 0.0]))
+        low = wp[:, j, 1] <= np.percentile(wp[:, j, 1], 20)
+        tilts.append(np.degrees(np.arccos(np.clip(up[low, 1], -1.0, 1.0))).mean())
+    return float(np.mean(tilts))
+
+
+def test_leaves_shared_between_standing_rigs_land_the_feet_flat():
+    """The robot's feet are leaves (no toe joint). Paired with it, Soldier's feet are framed as leaves too,
+    so a walk copied onto the robot lands them flat (stance tilt 3.8 degrees; 15 when Soldier's feet were
+    aimed at its toes), and the robot's walk lands Xbot's feet flat (1.4; 20 before)."""
+    assert _stance_tilt("characters/mixamo/Soldier.glb", "Walk", "characters/quaternius/robot.glb") < 8.0
+    assert _stance_tilt("characters/quaternius/robot.glb", "Robot_Walking", "characters/mixamo/Xbot.glb") < 8.0
+
+
+def test_leaves_of_a_rig_whose_rest_is_not_a_pose_are_not_shared():
+    """Bandai's zero pose is not a pose, so its leaves (head, hands, toes) say nothing about a bone: shared,
+    they tilted the robot's feet 60 degrees at every step. The robot keeps its own frames there (stance tilt
+    13-17 degrees, as before stop 32)."""
+    motion = load_motion(real_path("motions", "bandai-1", "data", "dataset-1_walk_normal_001.bvh")).slice(0, 200)
+    rig = canonical_rig(motion.skeleton, motion=motion)
+    assert not rig.rest_plausible and rig.leaf_slots.any() and rig.rest_pose_leaves is None
+    assert _stance_tilt("motions/bandai-1/data/dataset-1_walk_normal_001.bvh", None,
+                        "characters/quaternius/robot.glb") < 25.0

@@ -69,7 +69,8 @@ def _slot_angles(src_motion, out_motion, slots_mask=None):
     src = canonical_rig(src_motion.skeleton, motion=src_motion)
     tgt = canonical_rig(out_motion.skeleton)
     both = src.present & tgt.present if slots_mask is None else slots_mask
-    src, tgt = paired_rig(src, tgt.present), paired_rig(tgt, src.present)
+    src, tgt = (paired_rig(src, tgt.present, tgt.rest_pose_leaves),
+                paired_rig(tgt, src.present, src.rest_pose_leaves))
     a, b = src.slot_rotations(src_motion)[:, both], tgt.slot_rotations(out_motion)[:, both]
     return quat.angle(quat.mul(quat.conj(a), b))
 
@@ -193,7 +194,7 @@ def test_the_network_reads_a_poorer_source_in_the_target_rigs_own_frames(tiny, m
     oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
     poor_rig = canonical_rig(poor.skeleton, oracle, motion=poor)
     tgt = canonical_rig(xbot.skeleton, deform_joints=xbot)
-    turns = frame_turns(paired_rig(tgt, poor_rig.present), tgt)
+    turns = frame_turns(paired_rig(tgt, poor_rig.present, poor_rig.rest_pose_leaves), tgt)
     spine = rig.slots.index("spine")
     assert quat.angle(turns[spine]) > 0.01  # the spine's frame is one that pairing turns
     tiny.retarget(poor, xbot, optimize=False, source_mapping=oracle)

@@ -101,7 +101,7 @@ def run_p1(clips: list[ClipRef], ctx: EvalContext, max_frames: int | None) -> di
             poor_rig = canonical_rig(poor.skeleton, oracle, motion=poor)
             # The fills' outputs go onto the full rig in frames paired with the poorer rig's, as the
             # Retargeter and copy put them (canonical.paired_rig).
-            rig_out = paired_rig(rig, poor_rig.present)
+            rig_out = paired_rig(rig, poor_rig.present, poor_rig.rest_pose_leaves)
             outputs = {
                 "Copy (missing at rest)": retarget_copy(poor, character, source_rig=poor_rig, target_rig=rig),
                 "Nearest-parent fill": rig_out.to_motion(

@@ -230,8 +230,8 @@ class Retargeter:
         # world rotation on the same character (canonical.paired_rig); the network's slots keep the target's
         # own frames. The network reads the source in the frames it was trained in, a full rig's: where the
         # source lacks the slot a frame aims at (a spine without spine1), turned into the target's.
-        src_served = paired_rig(src, tgt.present) if keep else src
-        tgt_paired = self._target_paired_with(tgt, src.present)
+        src_served = paired_rig(src, tgt.present, tgt.rest_pose_leaves) if keep else src
+        tgt_paired = self._target_paired_with(tgt, src)
         tgt_served = tgt_paired if keep else tgt
         served = None if src_served is src else src_served.slot_rotations(at_rate, world)
         turns = None if tgt_paired is tgt else frame_turns(tgt_paired, tgt)
@@ -284,11 +284,13 @@ class Retargeter:
             self._target_rig = (character, canonical_rig(character.skeleton, deform_joints=deform))
         return self._target_rig[1]
 
-    def _target_paired_with(self, tgt: CanonicalRig, source_present: np.ndarray) -> CanonicalRig:
-        """``paired_rig(tgt, source_present)``, built once for a batch of clips from rigs with the same slots."""
-        key = source_present.tobytes()
+    def _target_paired_with(self, tgt: CanonicalRig, src: CanonicalRig) -> CanonicalRig:
+        """``paired_rig(tgt, ...)`` with the source rig, built once for a batch of clips from rigs with the same
+        slots and leaves."""
+        leaves = src.rest_pose_leaves
+        key = src.present.tobytes() + (b"" if leaves is None else leaves.tobytes())
         if self._paired_target is None or self._paired_target[0] is not tgt or self._paired_target[1] != key:
-            self._paired_target = (tgt, key, paired_rig(tgt, source_present))
+            self._paired_target = (tgt, key, paired_rig(tgt, src.present, leaves))
         return self._paired_target[2]
 
     def collision_model(self, character: Character, rig: CanonicalRig):
