@@ -355,3 +355,33 @@ def test_leaves_of_a_rig_whose_rest_is_not_a_pose_are_not_shared():
     assert not rig.rest_plausible and rig.leaf_slots.any() and rig.rest_pose_leaves is None
     assert _stance_tilt("motions/bandai-1/data/dataset-1_walk_normal_001.bvh", None,
                         "characters/quaternius/robot.glb") < 25.0
+
+
+@pytest.mark.parametrize("convention", sorted(conventions()))
+def test_every_naming_convention_copies_p1s_poorer_rigs_back_exactly(convention):
+    """Each rig naming convention's synthetic rig, cut down by every P1 pattern and copied back onto itself:
+    the joints both rigs have keep their world rotations. Before stop 32 the head without its neck was 9.7
+    degrees off on most conventions (a leaf keeping its rest relation to a parent the other rig lacks), and
+    Kinect's wrist without its hand tip 6."""
+    from moma_rt import Motion
+    from moma_rt.evaluation.p1_cross_skeleton import P1_VARIANTS, p1_removed_joints
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    sk = conventions()[convention][0]
+    rng = np.random.default_rng(0)
+    clip = Motion(sk, quat.normalize(np.tile(quat.identity(), (4, sk.num_joints, 1))
+                                     + 0.2 * rng.normal(size=(4, sk.num_joints, 4))),
+                  np.tile([0.0, 1.0, 0.0], (4, 1)), 30.0)
+    rig = canonical_rig(sk)
+    for variant, drop in P1_VARIANTS.items():
+        removed = set(p1_removed_joints(rig, drop))
+        if not removed:
+            continue
+        kept = [j for j in range(sk.num_joints) if j not in removed]
+        poor = remove_joints(clip, [sk.names[j] for j in sorted(removed)], end_sites=True)
+        oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
+        out = retarget_copy(poor, sk, source_rig=canonical_rig(poor.skeleton, oracle), target_rig=rig)
+        both = [j for j in kept if rig.mapping.joint_slots[j] >= 0]
+        a, b = clip.fk()[0][:, both], out.fk()[0][:, both]
+        assert np.degrees(quat.angle(quat.mul(quat.conj(a), b))).max() < 1e-4, variant
