@@ -403,6 +403,22 @@ def _fastest(best, rows):
     return [b if r is None or (b is not None and b["cpu_ms"] <= r["cpu_ms"]) else r for b, r in zip(best, rows)]
 
 
+def _settings_spec(spec: str) -> dict:
+    """``--also`` NAME=VALUE[,NAME=VALUE]: JSON values, Python's True / False / None accepted too."""
+    out = {}
+    for item in spec.split(","):
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise SystemExit(f"--also {spec!r}: {item!r} is not NAME=VALUE")
+        value = {"True": "true", "False": "false", "None": "null"}.get(value, value)
+        try:
+            out[name] = json.loads(value)
+        except json.JSONDecodeError:
+            raise SystemExit(f"--also {spec!r}: the value of {name} ({value!r}) is not a number, true, false "
+                             "or null") from None
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="five cases, 12 frames, a 4-point sweep")
@@ -460,8 +476,7 @@ def main(argv=None) -> int:
     if args.per_frame:
         variants.append((dict(options, temporal=False), ", per-frame", False))
     for spec in args.also:
-        extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in spec.split(","))}
-        variants.append((dict(options, **extra), f", {spec}", False))
+        variants.append((dict(options, **_settings_spec(spec)), f", {spec}", False))
     for case in cases:
         for opts, suffix, with_old in variants:
             new = old = None
