@@ -357,9 +357,8 @@ def paired_rig(rig: CanonicalRig, other_present: np.ndarray, other_leaves: np.nd
     A shared slot with none of its aims shared is framed by whatever each rig has below it. Where the other
     rig makes it a leaf (a hand whose fingers are gone, a head with eyes but no head end, a thumb whose one
     tip points far from a thumb), it is a leaf here too (``other_leaves``, when both rests are standing
-    poses), and a leaf keeps its rest
-    relation to its nearest shared ancestor rather than to a parent the other rig lacks (a head without its
-    neck). Otherwise one rig aims the joint at its bone and the other keeps it at rest, and the copy turns
+    poses), and a leaf keeps its rest relation to its nearest shared ancestor rather than to a parent the
+    other rig lacks (a head without its neck). Otherwise one rig aims the joint at its bone and the other keeps it at rest, and the copy turns
     it by the angle between them (P1 before stop 32: 6 degrees at Mixamo hands, 13 at the robot's head).
 
     Args:

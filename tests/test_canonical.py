@@ -289,6 +289,31 @@ def test_ue_clip_without_spine_02_keeps_the_legs_where_they_were():
                                    atol=1e-9, err_msg=n)
 
 
+def _p1_copied_back(clip, rig) -> dict:
+    """Each P1 pattern's poorer clip copied back onto ``clip``'s own rig: per pattern, the largest world-rotation
+    difference, in degrees, over the mapped joints both rigs have, and that joint's name."""
+    from moma_rt.evaluation.p1_cross_skeleton import P1_VARIANTS, p1_removed_joints
+    from moma_rt.motion import remove_joints
+    from moma_rt.slots import SlotMapping
+
+    sk = clip.skeleton
+    out = {}
+    for variant, drop in P1_VARIANTS.items():
+        removed = set(p1_removed_joints(rig, drop))
+        if not removed:
+            continue
+        kept = [j for j in range(sk.num_joints) if j not in removed]
+        poor = remove_joints(clip, [sk.names[j] for j in sorted(removed)], end_sites=True)
+        oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
+        back = retarget_copy(poor, sk, source_rig=canonical_rig(poor.skeleton, oracle, motion=poor), target_rig=rig)
+        both = [j for j in kept if rig.mapping.joint_slots[j] >= 0]
+        a, b = clip.fk()[0][:, both], back.fk()[0][:, both]
+        per_joint = np.degrees(quat.angle(quat.mul(quat.conj(a), b))).max(axis=0)
+        k = int(np.argmax(per_joint))
+        out[variant] = (float(per_joint[k]), sk.names[both[k]])
+    return out
+
+
 P1_CLIPS = [("characters/mixamo/Soldier.glb", "Walk"), ("characters/mixamo/Xbot.glb", "run"),
             ("fbx/ue_roll_forward_inplace.fbx", None), ("characters/quaternius/robot.glb", "Robot_Dance")]
 
@@ -300,24 +325,9 @@ def test_every_p1_pattern_copies_the_joints_both_rigs_have_exactly(path, clip):
     (6 degrees on Mixamo, 13 on UE), a head with eyes but no head end (Xbot, 10), a head without its neck
     (the robot, 13) and the robot's thumbs without thumb2 (97) were copied in frames the two rigs made
     differently, so every method in P1 carried that error."""
-    from moma_rt.evaluation.p1_cross_skeleton import P1_VARIANTS, p1_removed_joints
-    from moma_rt.motion import remove_joints
-    from moma_rt.slots import SlotMapping
-
     full = load_motion(real_path(*path.split("/")), clip=clip).slice(0, 30)
-    rig = canonical_rig(full.skeleton, motion=full)
-    sk = full.skeleton
-    for variant, drop in P1_VARIANTS.items():
-        removed = set(p1_removed_joints(rig, drop))
-        kept = [j for j in range(sk.num_joints) if j not in removed]
-        poor = remove_joints(full, [sk.names[j] for j in sorted(removed)], end_sites=True)
-        oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
-        out = retarget_copy(poor, sk, source_rig=canonical_rig(poor.skeleton, oracle, motion=poor), target_rig=rig)
-        a, b = full.fk()[0], out.fk()[0]
-        both = [j for j in kept if rig.mapping.joint_slots[j] >= 0]
-        worst = np.degrees(quat.angle(quat.mul(quat.conj(a[:, both]), b[:, both]))).max()
-        assert worst < 1e-3, (variant, sk.names[both[int(np.argmax(
-            np.degrees(quat.angle(quat.mul(quat.conj(a[:, both]), b[:, both]))).max(axis=0)))]], worst)
+    for variant, (worst, joint) in _p1_copied_back(full, canonical_rig(full.skeleton, motion=full)).items():
+        assert worst < 1e-3, (variant, joint, worst)
 
 
 def _stance_tilt(source_path, source_clip, target_path) -> float:
@@ -364,24 +374,11 @@ def test_every_naming_convention_copies_p1s_poorer_rigs_back_exactly(convention)
     degrees off on most conventions (a leaf keeping its rest relation to a parent the other rig lacks), and
     Kinect's wrist without its hand tip 6."""
     from moma_rt import Motion
-    from moma_rt.evaluation.p1_cross_skeleton import P1_VARIANTS, p1_removed_joints
-    from moma_rt.motion import remove_joints
-    from moma_rt.slots import SlotMapping
 
     sk = conventions()[convention][0]
     rng = np.random.default_rng(0)
     clip = Motion(sk, quat.normalize(np.tile(quat.identity(), (4, sk.num_joints, 1))
                                      + 0.2 * rng.normal(size=(4, sk.num_joints, 4))),
                   np.tile([0.0, 1.0, 0.0], (4, 1)), 30.0)
-    rig = canonical_rig(sk)
-    for variant, drop in P1_VARIANTS.items():
-        removed = set(p1_removed_joints(rig, drop))
-        if not removed:
-            continue
-        kept = [j for j in range(sk.num_joints) if j not in removed]
-        poor = remove_joints(clip, [sk.names[j] for j in sorted(removed)], end_sites=True)
-        oracle = SlotMapping(poor.skeleton, rig.slots, rig.mapping.joint_slots[kept].copy(), ("oracle",) * len(kept))
-        out = retarget_copy(poor, sk, source_rig=canonical_rig(poor.skeleton, oracle), target_rig=rig)
-        both = [j for j in kept if rig.mapping.joint_slots[j] >= 0]
-        a, b = clip.fk()[0][:, both], out.fk()[0][:, both]
-        assert np.degrees(quat.angle(quat.mul(quat.conj(a), b))).max() < 1e-4, variant
+    for variant, (worst, joint) in _p1_copied_back(clip, canonical_rig(sk)).items():
+        assert worst < 1e-4, (variant, joint, worst)
