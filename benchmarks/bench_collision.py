@@ -121,6 +121,13 @@ def product_model(character, cache: dict):
     return rtg_instance(cache).collision_model(character, rig), rtg.variable_joints(rig)
 
 
+def product_anchor(source, character):
+    """The source anchor the Retargeter gives the optimizer (its source budget) for ``source`` onto
+    ``character``."""
+    return rtg.source_anchor(source, rtg.canonical_rig(source.skeleton, None, motion=source),
+                             rtg.canonical_rig(character.skeleton, None))
+
+
 def mse_to_source(motion, character, source, source_height: float) -> float | None:
     """MSE against the source clip on joints mapped to the same slot, positions relative to the hips, each
     side divided by its height."""
@@ -171,6 +178,7 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
     character = load(target, cache)
     motion, src, label = make_input(target, source, clip, frames, cache, given)
     model, variable = product_model(character, cache)
+    anchor = product_anchor(src, character) if motion.num_frames == src.num_frames else None
     src_height = src.skeleton.height()
     mse_src_in = mse_to_source(motion, character, src, src_height)
     skate_in = skate(motion, character)
@@ -179,7 +187,7 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
         gflops = matmul_gflops()
         start, cpu = time.perf_counter(), time.process_time()
         out, rep = optimize_collisions(motion, character, method=method, model=model, variable_joints=variable,
-                                       **options)
+                                       source=anchor, **options)
         wall = (time.perf_counter() - start) * 1e3 / motion.num_frames
         cpu = (time.process_time() - cpu) * 1e3 / motion.num_frames
         s = rep.summary()
@@ -200,6 +208,7 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
                    wall_ms=wall, cpu_ms=cpu, kept=f"{s.get('frames_checked', '-')}/{s.get('frames_input', '-')}",
                    collisions_before=s["collisions_before"], collisions_after=s["collisions_after"],
                    iterations=s["iterations"], detections=s["detections"], load=os.getloadavg()[0],
+                   unit=s["penalty_scale"], units_tried=s.get("units_tried"), source_capped=s.get("source_capped"),
                    per_frame=dict(ms=np.asarray(rep.ms_per_frame).tolist(),
                                   collisions=np.asarray(rep.collisions_before).tolist()))
         rows.append(row)

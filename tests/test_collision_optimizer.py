@@ -97,11 +97,12 @@ def test_no_variable_joints_leaves_the_motion_as_it_is(chain):
 
 def test_one_settings_object_owns_lambda(chain):
     from moma_rt.runtime.collision import DEFAULT_LAMBDA, OptimizerSettings
+    from moma_rt.runtime.collision.settings import UNIT_WITHOUT_SOURCE
 
     m = bend_motion(chain, [60.0, 65.0])
     _, rep = optimize_collisions(m, chain, lam=0.4)
     assert rep.lam == 0.4 and rep.settings.lam == 0.4 and rep.summary()["lam"] == 0.4
-    assert rep.summary()["penalty_scale"] == OptimizerSettings().penalty_scale
+    assert rep.summary()["penalty_scale"] == UNIT_WITHOUT_SOURCE  # no source: no budget, round 10's unit
     _, rep = optimize_collisions(m, chain, settings=OptimizerSettings(lam=0.3), window=4, overlap=1)
     assert rep.lam == 0.3 and rep.settings.window == 4
     assert OptimizerSettings().lam == DEFAULT_LAMBDA

@@ -13,7 +13,7 @@ from ..canonical import CanonicalRig, canonical_rig
 from ..errors import MomaError
 from ..motion import Motion
 from ..runtime import metrics
-from ..runtime.retargeter import variable_joints
+from ..runtime.retargeter import source_anchor, variable_joints
 from ..slots import default_slots
 from .context import EvalContext, feet_joints, finite_or_none, joint_positions, position_mse, prepare_clip
 from .selection import CLASSES, CharacterRef, ClipRef, classify_pair, pair_difference
@@ -88,6 +88,8 @@ def run_p3(clips: list[ClipRef], characters: list[CharacterRef], ctx: EvalContex
                 continue
             moma = res.motion
             reference = src if self_pair else copy
+            # The optimizer's source budget, as the Retargeter gives it (the copy and MoMa keep the source's frames).
+            anchor = source_anchor(src, src_rig, rig) if moma.num_frames == src.num_frames else None
             counts, fies = {}, {}
             for name, m in (("Copy", copy), ("MoMa (no opt)", moma)):
                 counts[name], fies[name] = frame_collisions(cm, ch, m)
@@ -97,7 +99,7 @@ def run_p3(clips: list[ClipRef], characters: list[CharacterRef], ctx: EvalContex
                                        ("MoMa + vertex opt", moma, "vertex")):
                 t = time.perf_counter()
                 out, rep = optimize_collisions(base, ch, model=cm, lam=lam, method=method, variable_joints=var,
-                                               foot_joints=feet, measure=False)
+                                               foot_joints=feet, measure=False, source=anchor)
                 seconds = time.perf_counter() - t
                 outs[name] = out
                 counts[name], fies[name] = frame_collisions(cm, ch, out)
@@ -105,7 +107,9 @@ def run_p3(clips: list[ClipRef], characters: list[CharacterRef], ctx: EvalContex
                 timing[name] = {"seconds": seconds, "ms_per_frame": float(np.mean(rep.ms_per_frame)),
                                 "collisions_before": float(np.mean(before)),
                                 "collisions_after": float(np.mean(counts[name])),
-                                "iterations": float(np.mean(rep.iterations))}
+                                "iterations": float(np.mean(rep.iterations)),
+                                "units_tried": [float(u) for u, _, _ in rep.ladder],
+                                "unit": float(rep.settings.penalty_scale), "source_capped": rep.source_capped}
                 frames_log.append({"pair": f"{ref.key} -> {cref.key}", "target": cref.key, "row": name,
                                    "method": method, "faces": ch.num_faces,
                                    "collisions": before.tolist(), "ms": rep.ms_per_frame.tolist()})

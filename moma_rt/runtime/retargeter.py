@@ -201,7 +201,8 @@ class Retargeter:
             report["mirror"] = mirror
         if optimize and character.has_mesh:
             t3 = time.perf_counter()
-            out, creport = self._optimize(out, character, tgt_rig, settings, options)
+            anchor = source_anchor(motion, src_rig, tgt_rig) if out.num_frames == motion.num_frames else None
+            out, creport = self._optimize(out, character, tgt_rig, settings, options, anchor)
             times["optimize"] = time.perf_counter() - t3
             report["optimizer"] = creport.summary()
             report["optimizer"]["lambda"] = creport.lam
@@ -305,14 +306,27 @@ class Retargeter:
             self._collision_models = {key: cached}  # one target at a time is the common case
         return cached[1]
 
-    def _optimize(self, motion: Motion, character: Character, rig: CanonicalRig, settings, options: dict):
+    def _optimize(self, motion: Motion, character: Character, rig: CanonicalRig, settings, options: dict,
+                  anchor=None):
         from .collision import optimize_collisions
 
-        kwargs = dict(settings=settings, variable_joints=variable_joints(rig), foot_joints=foot_joints(rig))
+        kwargs = dict(settings=settings, variable_joints=variable_joints(rig), foot_joints=foot_joints(rig),
+                      source=anchor)
         kwargs.update(options)
         if not any(k in kwargs for k in ("joint_groups", "rest_pose", "excluded_pairs", "model")):
             kwargs["model"] = self.collision_model(character, rig)
         return optimize_collisions(motion, character, **kwargs)
+
+
+def source_anchor(source: Motion, source_rig: CanonicalRig, target_rig: CanonicalRig):
+    """The source clip's joint positions on the target's joints of the same slot, relative to the hips and over
+    the source's height: what the optimizer's source budget measures against (``collision.budget``). None
+    when fewer than three joints share a slot."""
+    from .collision.budget import source_anchor as anchor_from_slots
+
+    return anchor_from_slots(source.fk()[1], source_rig.mapping.joint_slots, source_rig.mapping.joint_for("hips"),
+                             source.skeleton.height(), target_rig.mapping.joint_slots,
+                             target_rig.mapping.joint_for("hips"))
 
 
 def _to_motion_in_blocks(rig: CanonicalRig, slot_rotations: np.ndarray, hips: np.ndarray, fps: float, name: str,

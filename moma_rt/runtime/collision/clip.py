@@ -23,16 +23,19 @@ CAP_RAMP_FACTORS = (1.0, 2.0, 3.0)
 CAP_ENOUGH = 0.9
 
 
-def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
+def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings, source_budget=None):
     """Every frame's increments, kept code and counts: the key frames' solved increments smoothed over time,
     interpolated in between, and scaled by the clip's guard (:mod:`.guard`). -> (T, n, 3), (T,), (T,), (T,),
-    and what the jerk cap did (``CollisionReport.jerk_capped``)
+    what the jerk cap did (``CollisionReport.jerk_capped``), whether the output before the source budget
+    was over it, and what the budget did ("", "scaled A" or "input")
 
     The Gaussian's width is the narrowest whose whole correction stays within the jerk budget
     (:func:`_smoothing_choice`). The guard can undo that: a wider correction reaches frames that then have
     to be scaled down, and the ramps are jerk too. So when a wider width was chosen and its guarded output
     is over the budget, the narrowest width is guarded as well, and the smoother of the two outputs kept.
-    Last, the jerk cap (:func:`_jerk_capped`)."""
+    Then the jerk cap (:func:`_jerk_capped`), and last, given ``source_budget`` (a
+    :class:`~.budget.SourceAnchor` and the largest MSE against it allowed), the source budget
+    (:func:`_source_capped`)."""
     chosen, narrowest, budget = _smoothing_choice(solver, nt, settings)
     counts: dict = {}  # every guard's counts of this clip, by frame and increments
     out = _guarded(solver, chosen, settings, counts=counts)
@@ -41,7 +44,43 @@ def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings):
         if jerk > budget:
             other = _guarded(solver, narrowest, settings, counts=counts)
             out = other if _jerk_with(solver, other[0]) < jerk else out
-    return _jerk_capped(solver, out, chosen, counts, settings)
+    out = _jerk_capped(solver, out, chosen, counts, settings)
+    if source_budget is None:
+        return out + (False, "")
+    return _source_capped(solver, out, source_budget[0], source_budget[1], counts, settings)
+
+
+def _source_capped(solver: WindowSolver, out, anchor, limit: float, counts: dict, settings: OptimizerSettings):
+    """The output, or its whole correction scaled down until its MSE against the source (``anchor``) is at
+    most ``limit``, guarded again, and within the jerk cap; else the input. -> the tuple of
+    :func:`_jerk_capped` plus whether ``out`` was over the limit, and "" / "scaled A" / "input"
+
+    The scale is the largest within the limit (bisection, forward kinematics only); the guard then scales
+    frames down further or gives them back, which moves them toward the input, so the check after it
+    passes in the common case, and a second round aims lower by what the first overshot."""
+    increments = out[0]
+    if anchor.mse(_positions_with(solver, increments)) <= limit:
+        return out + (False, "")
+    base = anchor.mse(solver.base_pos)
+    cap = None if settings.jerk_cap is None or increments.shape[0] < 4 else \
+        settings.jerk_cap * _frame_jerk(solver.base_pos)
+    target = limit
+    for _ in range(CAP_ROUNDS):
+        alpha = _largest_scale_within(solver, increments, target,
+                                      measure=lambda inc: anchor.mse(_positions_with(solver, inc)))
+        if alpha <= 0.0:
+            break
+        scaled = _guarded(solver, alpha * increments, settings, counts=counts)
+        kept = scaled[1].copy()
+        kept[(kept == KEPT_SOLVED)] = KEPT_CHECKED  # a frame is "solved" only with its whole correction
+        scaled = (scaled[0], kept) + tuple(scaled[2:])
+        error = anchor.mse(_positions_with(solver, scaled[0]))
+        if error <= limit and (cap is None or _jerk_with(solver, scaled[0]) <= cap):
+            return scaled + (out[4], True, f"scaled {alpha:.2f}")
+        target = base + 0.8 * (target - base) * (limit - base) / max(error - base, 1e-300)
+    nt = increments.shape[0]
+    return (np.zeros_like(increments), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
+            np.zeros(nt), out[4], True, "input")
 
 
 def _jerk_capped(solver: WindowSolver, out, chosen: np.ndarray, counts: dict, settings: OptimizerSettings):
@@ -123,17 +162,19 @@ def _pairs_removed(solver: WindowSolver, out) -> int:
     return sum(solver.input_pairs(t) for t in changed) - int(out[2][changed].sum())
 
 
-def _largest_scale_within(solver: WindowSolver, increments: np.ndarray, cap: float, steps: int = 10) -> float:
-    """The largest ``a`` in [0, 1] (to ``2**-steps``) with the input's jerk under ``a * increments`` at most
-    ``cap``, taking the jerk as rising with ``a`` (bisection).
+def _largest_scale_within(solver: WindowSolver, increments: np.ndarray, cap: float, steps: int = 10,
+                          measure=None) -> float:
+    """The largest ``a`` in [0, 1] (to ``2**-steps``) with the input's jerk (or ``measure(increments)``)
+    under ``a * increments`` at most ``cap``, taking it as rising with ``a`` (bisection).
 
     One scale for the whole clip: round 8 also tried a curve lowest where the correction adds most jerk,
     and it removed less (P3, eight pairs over the cap: 33% against 53% of the pairs), because that is where
     the correction is largest, which is where the collisions are."""
+    measure = (lambda inc: _jerk_with(solver, inc)) if measure is None else measure
     lo, hi = 0.0, 1.0
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        if _jerk_with(solver, mid * increments) <= cap:
+        if measure(mid * increments) <= cap:
             lo = mid
         else:
             hi = mid

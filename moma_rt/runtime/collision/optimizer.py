@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -31,7 +31,8 @@ from ._blas import single_thread_blas
 from .detect import CollisionModel
 from .parts import default_variable_joints
 from .penalty import FaceObjective
-from .clip import _all_frames
+from .budget import SourceAnchor
+from .clip import _all_frames, _pairs_removed
 from .report import KEPT_INPUT, CollisionReport, FrameCounter, frame_collisions
 from .settings import OptimizerSettings
 from .vertex_baseline import VertexObjective
@@ -44,7 +45,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
                         settings: OptimizerSettings | None = None, model: CollisionModel | None = None,
                         variable_joints=None, foot_joints=None, joint_groups=None, rest_pose=None,
                         excluded_pairs=None, neighbour_hops: int = 2, rest_margin: float = 0.0,
-                        **options) -> tuple[Motion, CollisionReport]:
+                        source: SourceAnchor | None = None, **options) -> tuple[Motion, CollisionReport]:
     """Remove self-collisions of a skinned character from a motion, staying close to a reference.
 
     Args:
@@ -61,6 +62,10 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
             planted-leg freeze); default ``Skeleton.foot_joints`` (by name). The Retargeter passes the rig's
             toe or foot slots (``retargeter.foot_joints``).
         joint_groups, rest_pose, excluded_pairs, neighbour_hops, rest_margin: see :class:`CollisionModel`.
+        source: the source clip's joint positions on this skeleton (:class:`~.budget.SourceAnchor`, the
+            Retargeter's :func:`~moma_rt.runtime.retargeter.source_anchor`): the output's MSE against it stays
+            within ``settings.source_budget`` of the input's, the unit chosen per clip (the ladder). Without
+            it, ``penalty_scale`` alone.
 
     Returns:
         The optimised motion (same skeleton, frames, root and translations) and a :class:`CollisionReport`.
@@ -69,7 +74,7 @@ def optimize_collisions(motion: Motion, character: Character, *, reference: Moti
     with single_thread_blas():
         return _optimize(motion, character, reference, settings, model, variable_joints, foot_joints,
                          dict(joint_groups=joint_groups, rest_pose=rest_pose, excluded_pairs=excluded_pairs,
-                              neighbour_hops=neighbour_hops, rest_margin=rest_margin))
+                              neighbour_hops=neighbour_hops, rest_margin=rest_margin), source)
 
 
 def _checked_inputs(motion: Motion, character: Character, reference: Motion | None) -> Motion:
@@ -140,8 +145,64 @@ def _solver(motion, character, reference, settings, model, variable, keys, feet=
                         settings.solved())
 
 
+@dataclass
+class _Attempt:
+    """One solve of the clip at one unit: the solver, ``_all_frames``' output, its time per frame, and the
+    penalised pairs it removes."""
+    solver: WindowSolver
+    frames: tuple
+    ms: np.ndarray
+    removed: int
+
+    @property
+    def over_budget(self) -> bool:
+        return bool(self.frames[5])
+
+
+def _attempt(motion, character, reference, settings: OptimizerSettings, model, variable, feet, keys,
+             budget, shared: WindowSolver | None) -> _Attempt:
+    """Solve the clip once with ``settings`` (the input's counts shared with an earlier attempt's solver)."""
+    solver = _solver(motion, character, reference, settings, model, variable, keys, feet)
+    if shared is not None:
+        # The input frames' counts are the same at every unit: count each once.
+        solver.input_count, solver.input_fie, solver._input_lower = \
+            shared.input_count, shared.input_fie, shared._input_lower
+    solver.run()
+    setup = time.perf_counter()
+    frames = _all_frames(solver, motion.num_frames, settings.solved(), budget)
+    nt = motion.num_frames
+    # Each key frame's time covers the frames up to the next key frame.
+    span = np.searchsorted(keys, np.arange(nt), side="right") - 1
+    per_key = np.bincount(span, minlength=keys.shape[0])[span]
+    ms = solver.ms[span] / per_key + (time.perf_counter() - setup) * 1e3 / max(nt, 1)
+    return _Attempt(solver, frames, ms, _pairs_removed(solver, frames))
+
+
+def _ladder(first: _Attempt, solve, settings: OptimizerSettings) -> tuple[_Attempt, list[_Attempt]]:
+    """The unit chosen per clip (``settings.ladder_down`` / ``ladder_up``): from ``first`` (at
+    ``penalty_scale``), lower units while the output was over the source budget, or higher ones while it was
+    within it and removed less than ``removal_goal``; of those tried, the one that removes the most pairs
+    (all within the budget after :func:`.clip._source_capped`), the lower unit on a tie.
+    -> the chosen attempt, every attempt"""
+    tried = [first]
+    total = max(sum(first.solver.input_pairs(t) for t in range(first.solver.counter.motion.num_frames)), 1)
+    if first.over_budget:
+        for factor in settings.ladder_down:
+            tried.append(solve(settings.penalty_scale * factor))
+            if not tried[-1].over_budget:
+                break
+    else:
+        for factor in settings.ladder_up:
+            if tried[-1].over_budget or tried[-1].removed >= settings.removal_goal * total:
+                break
+            tried.append(solve(settings.penalty_scale * factor))
+    units = [a.solver.settings.penalty_scale for a in tried]
+    best = max(range(len(tried)), key=lambda i: (tried[i].removed, -units[i]))
+    return tried[best], tried
+
+
 def _optimize(motion, character, reference, settings: OptimizerSettings, model, variable_joints, foot_joints,
-              model_options: dict) -> tuple[Motion, CollisionReport]:
+              model_options: dict, source: SourceAnchor | None = None) -> tuple[Motion, CollisionReport]:
     reference = _checked_inputs(motion, character, reference)
     load = os.getloadavg()
     if model is None:
@@ -151,22 +212,34 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     nt = motion.num_frames
     step = settings.step(motion.fps)
     keys = np.unique(np.concatenate([np.arange(0, nt, step), [nt - 1]])).astype(np.int64)
-    solver = _solver(motion, character, reference, settings, model, variable, keys, feet)
-    solver.run()
-    start = time.perf_counter()
-    delta, kept, after, fie_a, capped = _all_frames(solver, nt, settings.solved())
+    budget = None
+    if source is not None and settings.source_budget is not None and nt:
+        if source.positions.shape[:2] != (nt, character.skeleton.num_joints):
+            raise InvalidDataError(f"the source anchor has {source.positions.shape[:2]} frames and joints, the "
+                                   f"motion ({nt}, {character.skeleton.num_joints})")
+        base = source.mse(motion.fk()[1] / model.height)
+        budget = (source, base * (1.0 + settings.source_budget))
+    settings = settings.with_unit(budget is not None)
+
+    first = _attempt(motion, character, reference, settings, model, variable, feet, keys, budget, None)
+
+    def solve(unit: float) -> _Attempt:
+        return _attempt(motion, character, reference, replace(settings, penalty_scale=unit), model, variable,
+                        feet, keys, budget, first.solver)
+    chosen, tried = (first, [first]) if budget is None else _ladder(first, solve, settings)
+    solver = chosen.solver
+    delta, kept, after, fie_a, capped, _, budget_label = chosen.frames
     counter = solver.counter
+    start = time.perf_counter()
     out_rot = np.stack([counter.rotations(t, delta[t]) if kept[t] != KEPT_INPUT else motion.rotations[t]
                         for t in range(nt)]) if nt else motion.rotations.copy()
-    ms = np.zeros(nt)
-    # Each key frame's time covers the frames up to the next key frame.
     span = np.searchsorted(keys, np.arange(nt), side="right") - 1
-    ms += solver.ms[span] / np.bincount(span, minlength=keys.shape[0])[span]
-    iters = solver.iterations[span] / np.bincount(span, minlength=keys.shape[0])[span]
-    evals = solver.evaluations[span] / np.bincount(span, minlength=keys.shape[0])[span]
+    per_key = np.bincount(span, minlength=keys.shape[0])[span]
+    iters = sum(a.solver.iterations[span] for a in tried) / per_key
+    evals = sum(a.solver.evaluations[span] for a in tried) / per_key
     first_pairs = np.zeros(nt, dtype=np.int64)
-    first_pairs[keys] = solver.first_pairs
-    ms += (time.perf_counter() - start) * 1e3 / max(nt, 1)
+    first_pairs[keys] = first.solver.first_pairs
+    ms = sum(a.ms for a in tried) + (time.perf_counter() - start) * 1e3 / max(nt, 1)
     result = replace(motion, rotations=out_rot)
     # Motion normalises its quaternions, which is not idempotent in floating point: frames given back
     # unchanged are the input's to the bit, and every frame exactly what the report counted.
@@ -182,8 +255,14 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     else:
         before, fie_b = np.zeros(nt, dtype=np.int64), np.zeros(nt)
         after, fie_a = np.zeros(nt, dtype=np.int64), np.zeros(nt)
-    report = CollisionReport(settings.method, before, after, fie_b, fie_a, ms, iters, evals,
-                             solver.detections.copy(), first_pairs, load, kept, settings, capped)
+    detections = sum(a.solver.detections for a in tried)
+    ladder = tuple((a.solver.settings.penalty_scale, a.removed, a.over_budget) for a in tried)
+    source_mse = None
+    if budget is not None:
+        source_mse = (budget[0].mse(solver.base_pos), budget[0].mse(result.fk()[1] / model.height))
+    report = CollisionReport(settings.method, before.copy(), after, fie_b.copy(), fie_a, ms, iters, evals,
+                             detections, first_pairs, load, kept, solver.settings, capped,
+                             budget_label, ladder, source_mse)
     return result, report
 
 
@@ -205,6 +284,7 @@ def window_objective_at(motion: Motion, character: Character, first: int, length
     if model is None:
         model = CollisionModel(character)
     variable = resolve_variable_joints(character.skeleton, variable_joints)
+    settings = settings.with_unit(False)
     ks = np.arange(length)
     solver = _solver(motion, character, motion, settings, model, variable, np.arange(first, first + length))
     for k in ks.tolist():

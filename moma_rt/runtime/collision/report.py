@@ -40,6 +40,11 @@ class CollisionReport:
         jerk_capped: what the jerk cap did to the clip (``settings.jerk_cap``): "" nothing (the output was
             within it), "closed ramp xF" (the guard again with its gaps closed, its ramps F times as wide),
             "scaled A" (the whole correction times A, guarded again) or "input" (the clip given back).
+        source_capped: what the source budget did (``settings.source_budget``, with a source given): ""
+            nothing, "scaled A" or "input", as for the jerk cap.
+        ladder: the units tried (``settings.ladder_*``), in order: (unit, penalised pairs removed, whether
+            the output was over the source budget before it was scaled down).
+        source_mse: the input's and the output's MSE against the source (heights squared), given one.
     """
 
     method: str
@@ -56,6 +61,9 @@ class CollisionReport:
     kept: np.ndarray | None = None
     settings: OptimizerSettings | None = None
     jerk_capped: str = ""
+    source_capped: str = ""
+    ladder: tuple = ()
+    source_mse: tuple[float, float] | None = None
 
     @property
     def lam(self) -> float:
@@ -74,7 +82,10 @@ class CollisionReport:
                     ms_per_frame=float(np.mean(self.ms_per_frame)),
                     iterations=float(np.mean(self.iterations)), detections=float(np.mean(self.detections)),
                     frames_checked=int(np.sum(kept == KEPT_CHECKED)),
-                    frames_input=int(np.sum(kept == KEPT_INPUT)), jerk_capped=self.jerk_capped)
+                    frames_input=int(np.sum(kept == KEPT_INPUT)), jerk_capped=self.jerk_capped,
+                    source_capped=self.source_capped, units_tried=[float(u) for u, _, _ in self.ladder],
+                    source_mse_change=(None if self.source_mse is None or not self.source_mse[0] > 0 else
+                                       float(100.0 * (self.source_mse[1] / self.source_mse[0] - 1.0))))
 
 
 class FrameCounter:

@@ -7,6 +7,10 @@ from dataclasses import dataclass, fields, replace
 from ...errors import InvalidDataError
 
 DEFAULT_LAMBDA = 0.7  # the paper's best
+# The penalty's unit when none is set: the first rung of the ladder where a source budget holds the motion
+# (stop 33), and round 10's unit, calibrated on P3 for the +15% goal, where nothing does.
+LADDER_START = 0.05
+UNIT_WITHOUT_SOURCE = 0.001
 
 
 @dataclass(frozen=True)
@@ -22,7 +26,9 @@ class OptimizerSettings:
             λ = 0.7 removes 68% of the colliding faces at +14% MSE; with a scale of 1 our λ = 0.7 pushed much
             harder than that (+40% to +540% MSE against the source on the bench). 0.001 puts λ = 0.7 at the
             paper's point on P3 (65-71% of the FIE removed at +6% to +13% MSE on the isomorphic and
-            non-homeomorphic pairs; round 10 in ``docs/collision.md``).
+            non-homeomorphic pairs; round 10 in ``docs/collision.md``). None (the default): ``LADDER_START``
+            (0.05) when a source budget applies, the first rung of its ladder, else ``UNIT_WITHOUT_SOURCE``
+            (0.001, round 10's); a value set is the unit either way (the ladder starts there).
         method: "face" (conic field on face pairs) or "vertex" (the per-vertex baseline).
         sigma: cone height of the field.
         pair_set: which pairs the face penalty holds: "near" (every box-overlapping pair of the joint pairs
@@ -82,11 +88,24 @@ class OptimizerSettings:
             committed before it only (causal), and the guard scales each frame on its own (no
             ``fallback_frames``): the per-frame behaviour, cheaper per frame.
         measure: report the input's and the output's collisions per frame (False: zeros).
+        source_budget: given the source clip (``optimize_collisions(..., source=...)``, a
+            :class:`~.budget.SourceAnchor`; the Retargeter always gives it), the output's MSE against the
+            source is at most ``1 + source_budget`` times the input's (issue 11's +15%): the unit is chosen
+            per clip on the ladder below, and a correction still over it is scaled down (:mod:`.clip`).
+            None: no budget, ``penalty_scale`` alone.
+        ladder_down, ladder_up: the ladder of units, as multiples of ``penalty_scale``: an output over the
+            budget is solved again at the ``ladder_down`` units in turn until one is within it, and an output
+            within it that removes less than ``removal_goal`` of the penalised pairs at the ``ladder_up``
+            units in turn until one is over it or meets the goal; of the units tried, the output that
+            removes the most pairs within the budget (after its scaling) is returned. One rung each way
+            (stop 33, ``docs/collision.md``): a scaled-down output already keeps most of what a lower unit
+            removes, and 16 times the unit is where a walk's grazes go.
+        removal_goal: the share of penalised pairs removed above which no higher rung is tried.
     """
 
     lam: float = DEFAULT_LAMBDA
     method: str = "face"
-    penalty_scale: float = 0.001  # round 9: 1 -> 0.2; round 10: 0.2 -> 0.001 (docs/collision.md)
+    penalty_scale: float | None = None  # None: LADDER_START with a source, UNIT_WITHOUT_SOURCE without (stop 33)
     sigma: float = 0.01
     pair_set: str = "near"
     reach: float | None = 0.5
@@ -116,6 +135,10 @@ class OptimizerSettings:
     guard_share: float = 0.1  # round 7: 0 -> 0.1
     temporal: bool = True
     measure: bool = True
+    source_budget: float | None = 0.15  # stop 33
+    ladder_down: tuple[float, ...] = (0.25,)
+    ladder_up: tuple[float, ...] = (16.0,)
+    removal_goal: float = 0.95
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> InvalidDataError:
@@ -127,13 +150,25 @@ class OptimizerSettings:
             raise bad("method", "'face' or 'vertex'")
         if self.pair_set not in ("near", "colliding"):
             raise bad("pair_set", "'near' or 'colliding'")
-        for name in ("penalty_scale", "sigma", "max_angle", "step_bound", "solve_fps"):
+        if self.penalty_scale is not None and not self.penalty_scale > 0:
+            raise bad("penalty_scale", "positive or None")
+        for name in ("sigma", "max_angle", "step_bound", "solve_fps"):
             if not getattr(self, name) > 0:
                 raise bad(name, "positive")
         for name in ("velocity_weight", "acceleration_weight", "foot_weight", "contact_height", "smooth_frames",
                      "max_smooth_frames", "fallback_frames", "plant_ramp_frames"):
             if not getattr(self, name) >= 0:
                 raise bad(name, "0 or more")
+        if self.source_budget is not None and not self.source_budget >= 0:
+            raise bad("source_budget", "0 or more, or None")
+        object.__setattr__(self, "ladder_down", tuple(float(f) for f in self.ladder_down))
+        object.__setattr__(self, "ladder_up", tuple(float(f) for f in self.ladder_up))
+        if not all(0.0 < f < 1.0 for f in self.ladder_down):
+            raise bad("ladder_down", "multiples in (0, 1)")
+        if not all(f > 1.0 for f in self.ladder_up):
+            raise bad("ladder_up", "multiples above 1")
+        if not 0.0 < self.removal_goal <= 1.0:
+            raise bad("removal_goal", "in (0, 1]")
         if self.reach is not None and not self.reach > 0:
             raise bad("reach", "positive or None")
         for name in ("max_iter", "window"):
@@ -161,6 +196,13 @@ class OptimizerSettings:
             raise InvalidDataError(f"unknown optimizer setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         base = cls() if base is None else base
         return replace(base, **options) if options else base
+
+    def with_unit(self, budget: bool) -> "OptimizerSettings":
+        """These settings with ``penalty_scale`` set: its value, or the default for a clip with (``budget``)
+        or without a source budget."""
+        if self.penalty_scale is not None:
+            return self
+        return replace(self, penalty_scale=LADDER_START if budget else UNIT_WITHOUT_SOURCE)
 
     def solved(self) -> "OptimizerSettings":
         """The settings the window solver runs with: these, or with ``temporal`` off the per-frame ones."""
