@@ -128,9 +128,12 @@ def product_anchor(source, character):
                              rtg.canonical_rig(character.skeleton, None))
 
 
-def mse_to_source(motion, character, source, source_height: float) -> float | None:
+def mse_to_source(motion, character, source, source_height: float | None = None) -> float | None:
     """MSE against the source clip on joints mapped to the same slot, positions relative to the hips, each
-    side divided by its height."""
+    side divided by its rig's height (the canonical T-pose's, one definition for both sides; before stop 33
+    the source skeleton's height against the character's mesh height, which differ by up to 45%: the
+    Wizard's 2.10 against 3.06, so a clip on its own rig measured 7e-3 instead of 0). ``source_height``
+    overrides the source's."""
     try:
         from moma_rt.slots import map_skeleton
     except ImportError:
@@ -138,6 +141,8 @@ def mse_to_source(motion, character, source, source_height: float) -> float | No
     try:
         ms = map_skeleton(source.skeleton).joint_slots
         mt = map_skeleton(motion.skeleton).joint_slots
+        heights = (rtg.canonical_rig(source.skeleton, None, motion=source).height if source_height is None
+                   else source_height, rtg.canonical_rig(character.skeleton, None).height)
     except Exception:  # noqa: BLE001 - a mapping failure just drops this column
         return None
     pairs = [(i, int(np.flatnonzero(mt == s)[0])) for i, s in enumerate(ms) if s >= 0 and np.any(mt == s)]
@@ -151,8 +156,8 @@ def mse_to_source(motion, character, source, source_height: float) -> float | No
     # Aligned on the hips (slot 0) of each side: a BVH root can be a floor joint.
     hs = int(np.flatnonzero(ms == 0)[0]) if np.any(ms == 0) else 0
     ht = int(np.flatnonzero(mt == 0)[0]) if np.any(mt == 0) else 0
-    ps = (ps[:n] - ps[:n, hs:hs + 1]) / source_height
-    pt = (pt[:n] - pt[:n, ht:ht + 1]) / character.height()
+    ps = (ps[:n] - ps[:n, hs:hs + 1]) / heights[0]
+    pt = (pt[:n] - pt[:n, ht:ht + 1]) / heights[1]
     d = ps[:, a] - pt[:, b]
     return float(np.mean(np.sum(d * d, axis=-1)))
 
@@ -179,8 +184,7 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
     motion, src, label = make_input(target, source, clip, frames, cache, given)
     model, variable = product_model(character, cache)
     anchor = product_anchor(src, character) if motion.num_frames == src.num_frames else None
-    src_height = src.skeleton.height()
-    mse_src_in = mse_to_source(motion, character, src, src_height)
+    mse_src_in = mse_to_source(motion, character, src)
     skate_in = skate(motion, character)
     rows = []
     for method in methods:
@@ -191,7 +195,7 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
         wall = (time.perf_counter() - start) * 1e3 / motion.num_frames
         cpu = (time.process_time() - cpu) * 1e3 / motion.num_frames
         s = rep.summary()
-        mse_src_out = mse_to_source(out, character, src, src_height)
+        mse_src_out = mse_to_source(out, character, src)
         skate_out = skate(out, character)
         row = dict(target=target, faces=character.num_faces, input=label, method=method, solver=solver,
                    frames=motion.num_frames, fps=round(motion.fps), gflops=gflops,
@@ -277,7 +281,7 @@ def lambda_sweep(lams, frames, cache, options, methods=("face", "vertex")):
             s = rep.summary()
             p = dict(method=method, lam=lam, fie_before=s["fie_before"], fie_after=s["fie_after"],
                      mse_vs_input=mse(out, motion, character.height()),
-                     mse_src=mse_to_source(out, character, src, src.skeleton.height()),
+                     mse_src=mse_to_source(out, character, src),
                      ms_per_frame=s["ms_per_frame"])
             points.append(p)
             print(f"sweep {method} lam={lam:.2f}: FIE {p['fie_before']:.3f} -> {p['fie_after']:.3f}, "

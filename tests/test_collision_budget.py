@@ -25,7 +25,7 @@ def _anchor(chain, angles) -> SourceAnchor:
     """The chain bent by ``angles`` as the source, every joint its own slot."""
     nj = chain.skeleton.num_joints
     src = bend_motion(chain, angles)
-    return source_anchor(src.fk()[1], np.arange(nj), 0, chain.height(), np.arange(nj), 0)
+    return source_anchor(src.fk()[1], np.arange(nj), 0, chain.height(), np.arange(nj), 0, chain.height())
 
 
 def _source_mse(motion, chain, angles) -> float:
@@ -42,20 +42,20 @@ def test_source_anchor_pairs_joints_by_slot_and_measures_relative_to_the_hips():
     src = rng.normal(size=(3, 4, 3))
     # Target joint 0 is slot 5 (source joint 1), joint 1 slot 2 (source 3), joint 2 no slot, joint 3 slot 7
     # (source 0, the hips).
-    anchor = source_anchor(src, np.array([7, 5, -1, 2]), 0, 2.0, np.array([5, 2, -1, 7]), 3)
+    anchor = source_anchor(src, np.array([7, 5, -1, 2]), 0, 2.0, np.array([5, 2, -1, 7]), 3, 0.5)
     assert anchor.shared.tolist() == [True, True, False, True] and anchor.origin == 3
     assert np.allclose(anchor.positions[:, 0], (src[:, 1] - src[:, 0]) / 2.0)
     assert np.allclose(anchor.positions[:, 1], (src[:, 3] - src[:, 0]) / 2.0)
     assert np.all(np.isnan(anchor.positions[:, 2]))
     tgt = rng.normal(size=(3, 4, 3))
-    want = np.mean(np.sum(((tgt[:, [0, 1, 3]] - tgt[:, 3:4]) - anchor.positions[:, [0, 1, 3]]) ** 2, axis=-1))
+    want = np.mean(np.sum(((tgt[:, [0, 1, 3]] - tgt[:, 3:4]) / 0.5 - anchor.positions[:, [0, 1, 3]]) ** 2, axis=-1))
     assert anchor.mse(tgt) == pytest.approx(want)
     # The target placed exactly on the source (any hips position) is at 0.
     on = np.zeros_like(tgt)
-    on[:, [0, 1, 3]] = anchor.positions[:, [0, 1, 3]] + np.array([1.0, 2.0, 3.0])
+    on[:, [0, 1, 3]] = 0.5 * anchor.positions[:, [0, 1, 3]] + np.array([1.0, 2.0, 3.0])
     assert anchor.mse(on) == pytest.approx(0.0, abs=1e-24)
     # Too few shared joints: no anchor.
-    assert source_anchor(src, np.array([7, 5, -1, 2]), 0, 2.0, np.array([5, -1, -1, 9]), 0) is None
+    assert source_anchor(src, np.array([7, 5, -1, 2]), 0, 2.0, np.array([5, -1, -1, 9]), 0, 1.0) is None
 
 
 def test_bad_anchors_are_refused(chain):
@@ -63,6 +63,8 @@ def test_bad_anchors_are_refused(chain):
         SourceAnchor(np.zeros((2, 3)), 0)
     with pytest.raises(InvalidDataError, match="origin"):
         SourceAnchor(np.zeros((2, 3, 3)), 5)
+    with pytest.raises(InvalidDataError, match="target_height"):
+        SourceAnchor(np.zeros((2, 3, 3)), 0, 0.0)
     m = bend_motion(chain, ANGLES)
     with pytest.raises(InvalidDataError, match="source anchor"):
         optimize_collisions(m, chain, source=_anchor(chain, ANGLES[:4]))
@@ -129,6 +131,7 @@ def test_the_retargeter_holds_a_real_clip_within_the_budget(data):
     """Soldier's hands inside its hips (the *talk* clip of Ybot): every unit that removes the contacts moves
     the arms, +83% to +510% against the source before stop 33; the budget keeps it within +15%."""
     import moma_rt
+    from moma_rt.canonical import canonical_rig
     from moma_rt.slots import map_skeleton
 
     src = moma_rt.load_motion(data / "characters/mixamo/Ybot.glb", clip="talk").slice(0, 24)
@@ -138,13 +141,15 @@ def test_the_retargeter_holds_a_real_clip_within_the_budget(data):
     res = rtg.retarget(src, soldier, method="copy")
     rep = res.report["optimizer"]
 
+    heights = canonical_rig(src.skeleton, motion=src).height, canonical_rig(soldier.skeleton).height
+
     def source_mse(motion):  # the bench's measure (benchmarks/bench_collision.py), written out
         ms, mt = map_skeleton(src.skeleton).joint_slots, map_skeleton(motion.skeleton).joint_slots
         pairs = [(i, int(np.flatnonzero(mt == s)[0])) for i, s in enumerate(ms) if s >= 0 and np.any(mt == s)]
         a, b = (np.array(x) for x in zip(*pairs))
         ps, pt = src.fk()[1], motion.fk()[1]
-        ps = (ps - ps[:, int(np.flatnonzero(ms == 0)[0])][:, None]) / src.skeleton.height()
-        pt = (pt - pt[:, int(np.flatnonzero(mt == 0)[0])][:, None]) / soldier.height()
+        ps = (ps - ps[:, int(np.flatnonzero(ms == 0)[0])][:, None]) / heights[0]
+        pt = (pt - pt[:, int(np.flatnonzero(mt == 0)[0])][:, None]) / heights[1]
         return float(np.mean(np.sum((ps[:, a] - pt[:, b]) ** 2, axis=-1)))
 
     before, after = source_mse(plain), source_mse(res.motion)

@@ -24,13 +24,17 @@ ROWS = ("Copy", "MoMa (no opt)", "Copy + face opt", "MoMa + face opt", "MoMa + v
 COLLISION_BINS = (0, 1, 10, 50, 200)
 
 
-def _row_metrics(out: Motion, reference: Motion, rig: CanonicalRig, fie_frames: np.ndarray, feet) -> dict:
+def _row_metrics(out: Motion, reference: Motion, rig: CanonicalRig, fie_frames: np.ndarray, feet,
+                 anchor=None) -> dict:
     """Table 1 columns of one motion. MSE and jitter are over the joints that fill a slot: helpers (IK
     targets, weapon sockets) follow their parent in a retargeted clip, but move on their own in a clip on its
     own rig, and would measure the helpers, not the body. The MSE is aligned on the hips joint, not on joint
     0: a rig's root can be a ground control (the Wizard's ``Root``) that its own clips keep still while the
-    Retargeter moves it with the hips. Jitter keeps the root among its joints (stop 15's definition)."""
+    Retargeter moves it with the hips. Jitter keeps the root among its joints (stop 15's definition).
+    ``mse_source``: the MSE against the source clip that the optimizer's source budget holds (``anchor``,
+    :func:`~moma_rt.runtime.retargeter.source_anchor`; stop 33)."""
     p, r = joint_positions(out), joint_positions(reference)
+    mse_source = None if anchor is None else anchor.mse(p)
     slot_joints = np.flatnonzero(rig.mapping.joint_slots >= 0)
     hips = rig.mapping.joint_for("hips")
     aligned = np.concatenate([[hips], slot_joints[slot_joints != hips]])
@@ -38,7 +42,7 @@ def _row_metrics(out: Motion, reference: Motion, rig: CanonicalRig, fie_frames: 
     body = np.union1d([0], slot_joints)
     p, r = p[:, body], r[:, body]
     fie = float(np.mean(fie_frames))
-    return {"mse": mse, "fie": fie, "sce": metrics.sce(mse, fie),
+    return {"mse": mse, "mse_source": mse_source, "fie": fie, "sce": metrics.sce(mse, fie),
             "jitter": finite_or_none(metrics.jitter(p, r, fps=out.fps)) if out.num_frames >= 4 else None,
             "foot_skate": metrics.foot_skate(joint_positions(out), height=rig.height, feet=feet, fps=out.fps)}
 
@@ -113,7 +117,7 @@ def run_p3(clips: list[ClipRef], characters: list[CharacterRef], ctx: EvalContex
                 frames_log.append({"pair": f"{ref.key} -> {cref.key}", "target": cref.key, "row": name,
                                    "method": method, "faces": ch.num_faces,
                                    "collisions": before.tolist(), "ms": rep.ms_per_frame.tolist()})
-            rows = {name: _row_metrics(outs[name], reference, rig, fies[name], feet) for name in ROWS}
+            rows = {name: _row_metrics(outs[name], reference, rig, fies[name], feet, anchor) for name in ROWS}
             pair = {"source": ref.key, "target": cref.key, "frames": src.num_frames,
                     "class": classify_pair(slots, src_rig.present, rig.present),
                     "difference": pair_difference(slots, src_rig.present, rig.present),
@@ -145,7 +149,7 @@ def class_means(pairs: list[dict]) -> dict:
         table = {}
         for row in ROWS:
             vals = {}
-            for m in ("mse", "fie", "sce", "jitter", "foot_skate"):
+            for m in ("mse", "mse_source", "fie", "sce", "jitter", "foot_skate"):
                 xs = [p["rows"][row][m] for p in ps if p["rows"][row][m] is not None]
                 vals[m] = float(np.mean(xs)) if xs else None
             table[row] = vals

@@ -16,7 +16,9 @@ MSE_CAPTION = ("MSE: root-aligned joint positions over the target's height, squa
                "characters; the paper's Mixamo pairs were made by Mixamo's own copy-style retargeting), or, for "
                "a clip on its own character, against the clip itself. FIE: percent of faces in penalised "
                "self-collisions, per frame, mean over frames. SCE = MSE x FIE. Jitter: mean joint jerk over the "
-               "reference's. Foot skate: mean horizontal toe speed in contact, heights per second.")
+               "reference's. Foot skate: mean horizontal toe speed in contact, heights per second. MSE vs source: "
+               "against the source clip on the joints of the same slot, each side relative to its hips and over "
+               "its rig's height (the measure the optimizer's source budget holds within +15%, issue 11).")
 
 
 def fmt(x, digits: int = 4) -> str:
@@ -58,9 +60,9 @@ def p3_tables(results: dict) -> str:
             continue
         m = means[c]
         rows = [[r, m["rows"][r]["mse"], m["rows"][r]["fie"], m["rows"][r]["sce"], m["rows"][r]["jitter"],
-                 m["rows"][r]["foot_skate"]] for r in ROWS]
+                 m["rows"][r]["foot_skate"], m["rows"][r].get("mse_source")] for r in ROWS]
         out.append(f"### Table 1/2, {c} pairs ({m['pairs']} pairs, lambda {p3['lambda']})\n\n"
-                   + table(["Method", "MSE", "FIE %", "SCE", "Jitter", "Foot skate"], rows) + "\n")
+                   + table(["Method", "MSE", "FIE %", "SCE", "Jitter", "Foot skate", "MSE vs source"], rows) + "\n")
     out.append("_" + MSE_CAPTION + "_\n")
     rows = []
     for p in p3["pairs"]:

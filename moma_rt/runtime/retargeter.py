@@ -319,14 +319,15 @@ class Retargeter:
 
 
 def source_anchor(source: Motion, source_rig: CanonicalRig, target_rig: CanonicalRig):
-    """The source clip's joint positions on the target's joints of the same slot, relative to the hips and over
-    the source's height: what the optimizer's source budget measures against (``collision.budget``). None
-    when fewer than three joints share a slot."""
+    """The source clip's joint positions on the target's joints of the same slot, relative to the hips, each
+    side over its rig's height (the canonical T-pose's: one definition for a BVH without a mesh and a skinned
+    target): what the optimizer's source budget measures against (``collision.budget``). None when fewer
+    than three joints share a slot."""
     from .collision.budget import source_anchor as anchor_from_slots
 
     return anchor_from_slots(source.fk()[1], source_rig.mapping.joint_slots, source_rig.mapping.joint_for("hips"),
-                             source.skeleton.height(), target_rig.mapping.joint_slots,
-                             target_rig.mapping.joint_for("hips"))
+                             source_rig.height, target_rig.mapping.joint_slots, target_rig.mapping.joint_for("hips"),
+                             target_rig.height)
 
 
 def _to_motion_in_blocks(rig: CanonicalRig, slot_rotations: np.ndarray, hips: np.ndarray, fps: float, name: str,

@@ -1,8 +1,9 @@
 """The source budget: how far the optimizer may take a motion from the source clip it was retargeted from.
 
 Issue 11's goal "the motion stays the network's" is measured as the MSE against the source: the source's
-joint positions and the output's, each relative to its hips and divided by its own height, over the joints
-that fill the same slot (``benchmarks/bench_collision.py`` measures exactly this). The runtime has the
+joint positions and the output's, each relative to its hips and divided by its own rig's height (the
+canonical T-pose's, the same definition on both sides), over the joints that fill the same slot
+(``benchmarks/bench_collision.py`` and ``moma-eval`` P3 measure exactly this). The runtime has the
 source, so it can hold that goal itself: with a :class:`SourceAnchor`, the optimizer chooses the penalty's
 unit per clip (the ladder in :mod:`.optimizer`) and scales a correction down (:mod:`.clip`) so that the
 output's MSE against the source is at most ``1 + source_budget`` times the input's.
@@ -31,10 +32,12 @@ class SourceAnchor:
         positions: per frame, each target joint's source counterpart minus the source's hips, in source
             heights; NaN at target joints no source joint shares a slot with. (T, J, 3)
         origin: the target's hips joint: target positions are taken relative to it.
+        target_height: the height target positions are divided by (world units).
     """
 
     positions: np.ndarray
     origin: int
+    target_height: float = 1.0
 
     def __post_init__(self) -> None:
         p = np.asarray(self.positions, dtype=np.float64)
@@ -42,8 +45,11 @@ class SourceAnchor:
             raise InvalidDataError(f"source anchor positions must be (T, J, 3), got {p.shape}")
         if not 0 <= int(self.origin) < p.shape[1]:
             raise InvalidDataError(f"source anchor origin {self.origin} outside 0..{p.shape[1] - 1}")
+        if not self.target_height > 0:
+            raise InvalidDataError(f"source anchor target_height must be positive, got {self.target_height!r}")
         object.__setattr__(self, "positions", p)
         object.__setattr__(self, "origin", int(self.origin))
+        object.__setattr__(self, "target_height", float(self.target_height))
 
     @property
     def shared(self) -> np.ndarray:
@@ -51,23 +57,24 @@ class SourceAnchor:
         return ~np.isnan(self.positions[0, :, 0]) if self.positions.shape[0] else np.zeros(0, dtype=bool)
 
     def mse(self, positions: np.ndarray) -> float:
-        """Mean squared distance of target joint positions (T, J, 3), in target heights, to the source's, each
-        relative to its hips, over the shared joints (heights squared)."""
+        """Mean squared distance of target world joint positions (T, J, 3) to the source's, each relative to
+        its hips and over its height, over the shared joints (heights squared)."""
         shared = self.shared
-        rel = positions[:, shared] - positions[:, self.origin:self.origin + 1]
+        rel = (positions[:, shared] - positions[:, self.origin:self.origin + 1]) / self.target_height
         d = rel - self.positions[:, shared]
         return float(np.mean(np.sum(d * d, axis=-1)))
 
 
 def source_anchor(source_positions: np.ndarray, source_slots: np.ndarray, source_hips: int,
-                  source_height: float, target_slots: np.ndarray, target_hips: int) -> SourceAnchor | None:
+                  source_height: float, target_slots: np.ndarray, target_hips: int,
+                  target_height: float) -> SourceAnchor | None:
     """The :class:`SourceAnchor` of a source clip for a target skeleton, matching joints by slot.
 
     Args:
         source_positions: the source's world joint positions. (T, Js, 3)
         source_slots, target_slots: each joint's slot, -1 for none. (Js,), (Jt,) int
         source_hips, target_hips: each side's hips joint.
-        source_height: the source's height (its positions are divided by it).
+        source_height, target_height: each side's height (its positions are divided by it).
 
     Returns:
         The anchor, or None when fewer than ``MIN_SHARED_JOINTS`` joints share a slot.
@@ -82,4 +89,4 @@ def source_anchor(source_positions: np.ndarray, source_slots: np.ndarray, source
     src = np.asarray(source_positions, dtype=np.float64)
     out = np.full((src.shape[0], target_slots.shape[0], 3), np.nan)
     out[:, tj] = (src[:, sj] - src[:, source_hips:source_hips + 1]) / float(source_height)
-    return SourceAnchor(out, target_hips)
+    return SourceAnchor(out, target_hips, target_height)

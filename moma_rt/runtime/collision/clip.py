@@ -59,25 +59,28 @@ def _source_capped(solver: WindowSolver, out, anchor, limit: float, counts: dict
     frames down further or gives them back, which moves them toward the input, so the check after it
     passes in the common case, and a second round aims lower by what the first overshot."""
     increments = out[0]
-    if anchor.mse(_positions_with(solver, increments)) <= limit:
+
+    def error(inc: np.ndarray) -> float:
+        return anchor.mse(_positions_with(solver, inc) / solver.counter.scale)
+
+    if error(increments) <= limit:
         return out + (False, "")
-    base = anchor.mse(solver.base_pos)
+    base = error(np.zeros_like(increments))
     cap = None if settings.jerk_cap is None or increments.shape[0] < 4 else \
         settings.jerk_cap * _frame_jerk(solver.base_pos)
     target = limit
     for _ in range(CAP_ROUNDS):
-        alpha = _largest_scale_within(solver, increments, target,
-                                      measure=lambda inc: anchor.mse(_positions_with(solver, inc)))
+        alpha = _largest_scale_within(solver, increments, target, measure=error)
         if alpha <= 0.0:
             break
         scaled = _guarded(solver, alpha * increments, settings, counts=counts)
         kept = scaled[1].copy()
         kept[(kept == KEPT_SOLVED)] = KEPT_CHECKED  # a frame is "solved" only with its whole correction
         scaled = (scaled[0], kept) + tuple(scaled[2:])
-        error = anchor.mse(_positions_with(solver, scaled[0]))
-        if error <= limit and (cap is None or _jerk_with(solver, scaled[0]) <= cap):
+        reached = error(scaled[0])
+        if reached <= limit and (cap is None or _jerk_with(solver, scaled[0]) <= cap):
             return scaled + (out[4], True, f"scaled {alpha:.2f}")
-        target = base + 0.8 * (target - base) * (limit - base) / max(error - base, 1e-300)
+        target = base + 0.8 * (target - base) * (limit - base) / max(reached - base, 1e-300)
     nt = increments.shape[0]
     return (np.zeros_like(increments), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
             np.zeros(nt), out[4], True, "input")

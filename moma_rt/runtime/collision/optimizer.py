@@ -212,13 +212,13 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     nt = motion.num_frames
     step = settings.step(motion.fps)
     keys = np.unique(np.concatenate([np.arange(0, nt, step), [nt - 1]])).astype(np.int64)
-    budget = None
+    budget, source_base = None, None
     if source is not None and settings.source_budget is not None and nt:
         if source.positions.shape[:2] != (nt, character.skeleton.num_joints):
             raise InvalidDataError(f"the source anchor has {source.positions.shape[:2]} frames and joints, the "
                                    f"motion ({nt}, {character.skeleton.num_joints})")
-        base = source.mse(motion.fk()[1] / model.height)
-        budget = (source, base * (1.0 + settings.source_budget))
+        source_base = source.mse(motion.fk()[1])
+        budget = (source, source_base * (1.0 + settings.source_budget))
     settings = settings.with_unit(budget is not None)
 
     first = _attempt(motion, character, reference, settings, model, variable, feet, keys, budget, None)
@@ -259,7 +259,7 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     ladder = tuple((a.solver.settings.penalty_scale, a.removed, a.over_budget) for a in tried)
     source_mse = None
     if budget is not None:
-        source_mse = (budget[0].mse(solver.base_pos), budget[0].mse(result.fk()[1] / model.height))
+        source_mse = (source_base, budget[0].mse(result.fk()[1]))
     report = CollisionReport(settings.method, before.copy(), after, fie_b.copy(), fie_a, ms, iters, evals,
                              detections, first_pairs, load, kept, solver.settings, capped,
                              budget_label, ladder, source_mse)
