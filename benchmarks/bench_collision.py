@@ -183,7 +183,10 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
     character = load(target, cache)
     motion, src, label = make_input(target, source, clip, frames, cache, given)
     model, variable = product_model(character, cache)
-    anchor = product_anchor(src, character) if motion.num_frames == src.num_frames else None
+    # The old solver's code (``--worker``) has no source budget.
+    anchor = product_anchor(src, character) if motion.num_frames == src.num_frames and \
+        hasattr(rtg, "source_anchor") else None
+    extra = {} if anchor is None else {"source": anchor}
     mse_src_in = mse_to_source(motion, character, src)
     skate_in = skate(motion, character)
     rows = []
@@ -191,7 +194,7 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
         gflops = matmul_gflops()
         start, cpu = time.perf_counter(), time.process_time()
         out, rep = optimize_collisions(motion, character, method=method, model=model, variable_joints=variable,
-                                       source=anchor, **options)
+                                       **extra, **options)
         wall = (time.perf_counter() - start) * 1e3 / motion.num_frames
         cpu = (time.process_time() - cpu) * 1e3 / motion.num_frames
         s = rep.summary()
@@ -212,7 +215,7 @@ def run_case(target, source, clip, frames, methods, cache, options, solver="new"
                    wall_ms=wall, cpu_ms=cpu, kept=f"{s.get('frames_checked', '-')}/{s.get('frames_input', '-')}",
                    collisions_before=s["collisions_before"], collisions_after=s["collisions_after"],
                    iterations=s["iterations"], detections=s["detections"], load=os.getloadavg()[0],
-                   unit=s["penalty_scale"], units_tried=s.get("units_tried"), source_capped=s.get("source_capped"),
+                   unit=s.get("penalty_scale"), units_tried=s.get("units_tried"), source_capped=s.get("source_capped"),
                    per_frame=dict(ms=np.asarray(rep.ms_per_frame).tolist(),
                                   collisions=np.asarray(rep.collisions_before).tolist()))
         rows.append(row)

@@ -157,3 +157,22 @@ def test_the_retargeter_holds_a_real_clip_within_the_budget(data):
     assert rep["source_mse_change"] == pytest.approx(100.0 * (after / before - 1.0), abs=0.5)
     assert rep["collisions_after"] < rep["collisions_before"]
     assert len(rep["units_tried"]) >= 2 and rep["units_tried"][0] == LADDER_START
+
+
+def test_the_budget_bounds_the_displacement_from_the_input_too(chain):
+    # Toward the source, the MSE against it falls: only the displacement bound holds the repair back.
+    m = bend_motion(chain, ANGLES)
+    toward = ANGLES - 25.0
+    free, _ = optimize_collisions(m, chain, source=_anchor(chain, toward), max_displacement=None)
+
+    def moved(out):  # the MSE of the output against the input over the height, written out
+        d = (out.fk()[1] - m.fk()[1]) / chain.height()
+        return float(np.mean(np.sum(d * d, axis=-1)))
+
+    bound = 0.25 * moved(free)
+    assert bound > 0
+    out, rep = optimize_collisions(m, chain, source=_anchor(chain, toward), max_displacement=bound)
+    assert moved(out) <= bound * (1 + 1e-9)
+    assert rep.collisions_after.sum() < rep.collisions_before.sum()  # part of the repair is kept
+    with pytest.raises(InvalidDataError, match="max_displacement"):
+        OptimizerSettings(max_displacement=0.0)

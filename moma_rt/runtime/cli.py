@@ -115,6 +115,11 @@ def run_demo(args) -> int:
         print(f"collisions: FIE {o['fie_before']:.2f}% -> {o['fie_after']:.2f}% "
               f"({o['collisions_before']:.1f} -> {o['collisions_after']:.1f} pairs per frame, "
               f"{o['ms_per_frame']:.1f} ms per frame)")
+        if o.get("source_mse_change") is not None:
+            print(f"motion: MSE against the source {o['source_mse_change']:+.1f}% (budget "
+                  f"+{100 * o['source_budget']:g}%), penalty unit "
+                  f"{o['penalty_scale']:g} of {', '.join(f'{u:g}' for u in o['units_tried'])} tried"
+                  + (f", correction {o['source_capped']}" if o.get("source_capped") else ""))
     print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in rep["seconds"].items()))
     print(f"wrote {written} and {out / 'demo_report.json'}")
     return 0

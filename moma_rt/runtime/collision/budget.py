@@ -65,6 +65,13 @@ class SourceAnchor:
         return float(np.mean(np.sum(d * d, axis=-1)))
 
 
+    def displacement(self, positions: np.ndarray, base_positions: np.ndarray) -> float:
+        """Mean squared distance between two target world poses (T, J, 3) over the shared joints, over the
+        target's height (heights squared): how far a correction moved the motion."""
+        d = (positions[:, self.shared] - base_positions[:, self.shared]) / self.target_height
+        return float(np.mean(np.sum(d * d, axis=-1)))
+
+
 def source_anchor(source_positions: np.ndarray, source_slots: np.ndarray, source_hips: int,
                   source_height: float, target_slots: np.ndarray, target_hips: int,
                   target_height: float) -> SourceAnchor | None:

@@ -51,36 +51,46 @@ def _all_frames(solver: WindowSolver, nt: int, settings: OptimizerSettings, sour
 
 
 def _source_capped(solver: WindowSolver, out, anchor, limit: float, counts: dict, settings: OptimizerSettings):
-    """The output, or its whole correction scaled down until its MSE against the source (``anchor``) is at
-    most ``limit``, guarded again, and within the jerk cap; else the input. -> the tuple of
-    :func:`_jerk_capped` plus whether ``out`` was over the limit, and "" / "scaled A" / "input"
+    """The output, or its whole correction scaled down until it is within the source budget, guarded again,
+    and within the jerk cap; else the input. Within the budget: its MSE against the source (``anchor``) is at
+    most ``limit``, and its MSE against the input at most ``settings.max_displacement``. -> the tuple of
+    :func:`_jerk_capped` plus whether ``out`` was over the budget, and "" / "scaled A" / "input"
 
-    The scale is the largest within the limit (bisection, forward kinematics only); the guard then scales
+    The scale is the largest within the budget (bisection, forward kinematics only); the guard then scales
     frames down further or gives them back, which moves them toward the input, so the check after it
     passes in the common case, and a second round aims lower by what the first overshot."""
     increments = out[0]
+    scale = solver.counter.scale
+    base_world = solver.base_pos / scale
+    base = anchor.mse(base_world)
+    room = limit - base
 
-    def error(inc: np.ndarray) -> float:
-        return anchor.mse(_positions_with(solver, inc) / solver.counter.scale)
+    def excess(inc: np.ndarray) -> float:
+        """How far over the budget: at most 1 within it (the larger of the two shares used)."""
+        world = _positions_with(solver, inc) / scale
+        rise = anchor.mse(world) - base
+        share = rise / room if room > 0 else (0.0 if rise <= 0 else np.inf)
+        if settings.max_displacement is not None:
+            share = max(share, anchor.displacement(world, base_world) / settings.max_displacement)
+        return share
 
-    if error(increments) <= limit:
+    if excess(increments) <= 1.0:
         return out + (False, "")
-    base = error(np.zeros_like(increments))
     cap = None if settings.jerk_cap is None or increments.shape[0] < 4 else \
         settings.jerk_cap * _frame_jerk(solver.base_pos)
-    target = limit
+    target = 1.0
     for _ in range(CAP_ROUNDS):
-        alpha = _largest_scale_within(solver, increments, target, measure=error)
+        alpha = _largest_scale_within(solver, increments, target, measure=excess)
         if alpha <= 0.0:
             break
         scaled = _guarded(solver, alpha * increments, settings, counts=counts)
         kept = scaled[1].copy()
         kept[(kept == KEPT_SOLVED)] = KEPT_CHECKED  # a frame is "solved" only with its whole correction
         scaled = (scaled[0], kept) + tuple(scaled[2:])
-        reached = error(scaled[0])
-        if reached <= limit and (cap is None or _jerk_with(solver, scaled[0]) <= cap):
+        reached = excess(scaled[0])
+        if reached <= 1.0 and (cap is None or _jerk_with(solver, scaled[0]) <= cap):
             return scaled + (out[4], True, f"scaled {alpha:.2f}")
-        target = base + 0.8 * (target - base) * (limit - base) / max(reached - base, 1e-300)
+        target = 0.8 * target / max(reached, 1e-300)
     nt = increments.shape[0]
     return (np.zeros_like(increments), np.full(nt, KEPT_INPUT, dtype=np.int64), np.zeros(nt, dtype=np.int64),
             np.zeros(nt), out[4], True, "input")

@@ -97,10 +97,15 @@ class OptimizerSettings:
             budget is solved again at the ``ladder_down`` units in turn until one is within it, and an output
             within it that removes less than ``removal_goal`` of the penalised pairs at the ``ladder_up``
             units in turn until one is over it or meets the goal; of the units tried, the output that
-            removes the most pairs within the budget (after its scaling) is returned. One rung each way
-            (stop 33, ``docs/collision.md``): a scaled-down output already keeps most of what a lower unit
-            removes, and 16 times the unit is where a walk's grazes go.
+            removes the most pairs within the budget (after its scaling) is returned. Down to 0.0125 and
+            0.001 (round 10's unit, which a clip on its own character often needs), up to 0.8, where a
+            walk's grazes go (stop 33, ``docs/collision.md``).
         removal_goal: the share of penalised pairs removed above which no higher rung is tried.
+        max_displacement: with the source budget, the output's MSE against its input (the network's output;
+            heights squared, over the joints the source shares) is at most this too (None: no such bound).
+            Across bodies as different as the Fox and the Wizard the source's own MSE is so large that 15%
+            of it let a repair move the joints by 14% of the height (RMS); 2e-3 (4.5%) is above every repair
+            of the bench's walks that reaches 95% (1.8e-3 at most, stop 33).
     """
 
     lam: float = DEFAULT_LAMBDA
@@ -136,9 +141,10 @@ class OptimizerSettings:
     temporal: bool = True
     measure: bool = True
     source_budget: float | None = 0.15  # stop 33
-    ladder_down: tuple[float, ...] = (0.25,)
+    ladder_down: tuple[float, ...] = (0.25, 0.02)
     ladder_up: tuple[float, ...] = (16.0,)
     removal_goal: float = 0.95
+    max_displacement: float | None = 2e-3
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> InvalidDataError:
@@ -167,6 +173,8 @@ class OptimizerSettings:
             raise bad("ladder_down", "multiples in (0, 1)")
         if not all(f > 1.0 for f in self.ladder_up):
             raise bad("ladder_up", "multiples above 1")
+        if self.max_displacement is not None and not self.max_displacement > 0:
+            raise bad("max_displacement", "positive or None")
         if not 0.0 < self.removal_goal <= 1.0:
             raise bad("removal_goal", "in (0, 1]")
         if self.reach is not None and not self.reach > 0:
