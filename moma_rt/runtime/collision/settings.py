@@ -104,8 +104,8 @@ class OptimizerSettings:
         max_displacement: with the source budget, the output's MSE against its input (the network's output;
             heights squared, over the joints the source shares) is at most this too (None: no such bound).
             Across bodies as different as the Fox and the Wizard the source's own MSE is so large that 15%
-            of it let a repair move the joints by 14% of the height (RMS); 2e-3 (4.5%) is above every repair
-            of the bench's walks that reaches 95% (1.8e-3 at most, stop 33).
+            of it let a repair move the joints by 14% of the height (RMS); 5e-3 (7%) is above every repair
+            of the bench's that reaches 95% (2e-3 held the robot's walk to 93%, stop 33).
     """
 
     lam: float = DEFAULT_LAMBDA
@@ -144,7 +144,7 @@ class OptimizerSettings:
     ladder_down: tuple[float, ...] = (0.25, 0.02)
     ladder_up: tuple[float, ...] = (16.0,)
     removal_goal: float = 0.95
-    max_displacement: float | None = 2e-3
+    max_displacement: float | None = 5e-3
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> InvalidDataError:
