@@ -294,3 +294,7 @@ def test_an_optimised_clip_reports_its_collisions_and_what_the_jerk_cap_did(tiny
     entry = done[0]
     assert entry["fie_before"] > 0 and entry["fie_after"] <= entry["fie_before"]
     assert entry["jerk_capped"] in ("", "input") or entry["jerk_capped"].split()[0] in ("closed", "scaled")
+    # The source budget: a clip on its own rig comes back exactly, so the repair may not move it further.
+    assert entry["source_mse_change"] is not None and entry["source_mse_change"] <= 15.0 + 1e-6
+    assert entry["penalty_scale"] > 0 and (entry["source_capped"] in ("", "input")
+                                           or entry["source_capped"].startswith("scaled "))

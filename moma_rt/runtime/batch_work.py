@@ -92,6 +92,10 @@ def run_job(job: Job) -> dict:
             o = rep["optimizer"]
             entry["fie_before"], entry["fie_after"] = o["fie_before"], o["fie_after"]
             entry["jerk_capped"] = o.get("jerk_capped", "")
+            # The source budget (stop 33): the unit the ladder chose and how far the motion moved.
+            entry["penalty_scale"] = o.get("penalty_scale")
+            entry["source_mse_change"] = o.get("source_mse_change")
+            entry["source_capped"] = o.get("source_capped", "")
         return entry
     except MomaError as exc:
         return {"source": job.label, "error": str(exc)}
