@@ -147,16 +147,14 @@ def _solver(motion, character, reference, settings, model, variable, keys, feet=
 
 @dataclass
 class _Attempt:
-    """One solve of the clip at one unit: the solver, ``_all_frames``' output, its time per frame, and the
-    penalised pairs it removes."""
+    """One solve of the clip at one unit: the solver, ``_all_frames``' output, its time per frame, the
+    penalised pairs it removes, and whether it was over the source budget before :func:`.clip._source_capped`
+    scaled it down."""
     solver: WindowSolver
     frames: tuple
     ms: np.ndarray
     removed: int
-
-    @property
-    def over_budget(self) -> bool:
-        return bool(self.frames[5])
+    over_budget: bool
 
 
 def _attempt(motion, character, reference, settings: OptimizerSettings, model, variable, feet, keys,
@@ -175,7 +173,7 @@ def _attempt(motion, character, reference, settings: OptimizerSettings, model, v
     span = np.searchsorted(keys, np.arange(nt), side="right") - 1
     per_key = np.bincount(span, minlength=keys.shape[0])[span]
     ms = solver.ms[span] / per_key + (time.perf_counter() - setup) * 1e3 / max(nt, 1)
-    return _Attempt(solver, frames, ms, _pairs_removed(solver, frames))
+    return _Attempt(solver, frames, ms, _pairs_removed(solver, frames), bool(frames[5]))
 
 
 def _ladder(first: _Attempt, solve, settings: OptimizerSettings) -> tuple[_Attempt, list[_Attempt]]:
@@ -226,6 +224,7 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     def solve(unit: float) -> _Attempt:
         return _attempt(motion, character, reference, replace(settings, penalty_scale=unit), model, variable,
                         feet, keys, budget, first.solver)
+
     chosen, tried = (first, [first]) if budget is None else _ladder(first, solve, settings)
     solver = chosen.solver
     delta, kept, after, fie_a, capped, _, budget_label = chosen.frames
