@@ -176,3 +176,12 @@ def test_the_budget_bounds_the_displacement_from_the_input_too(chain):
     assert rep.collisions_after.sum() < rep.collisions_before.sum()  # part of the repair is kept
     with pytest.raises(InvalidDataError, match="max_displacement"):
         OptimizerSettings(max_displacement=0.0)
+
+
+def test_a_clip_the_retarget_returns_exactly_is_given_back_without_a_solve(chain):
+    # The source is the input itself (a clip on its own rig, copied exactly): the budget has no room.
+    m = bend_motion(chain, ANGLES)
+    out, rep = optimize_collisions(m, chain, source=_anchor(chain, ANGLES))
+    assert np.array_equal(out.rotations, m.rotations)
+    assert np.all(rep.iterations == 0) and rep.source_capped == "input" and len(rep.ladder) == 1
+    assert rep.collisions_before.sum() > 0 and np.array_equal(rep.collisions_after, rep.collisions_before)

@@ -145,6 +145,10 @@ def _solver(motion, character, reference, settings, model, variable, keys, feet=
                         settings.solved())
 
 
+# Heights squared: a source budget with less room than this holds a correction to 1e-5 of the height (RMS).
+NO_ROOM = 1e-10
+
+
 @dataclass
 class _Attempt:
     """One solve of the clip at one unit: the solver, ``_all_frames``' output, its time per frame, the
@@ -218,6 +222,10 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
         source_base = source.mse(motion.fk()[1])
         budget = (source, source_base * (1.0 + settings.source_budget))
     settings = settings.with_unit(budget is not None)
+    # A clip the retarget returns exactly (its own rig) leaves the budget no room: the input, unsolved.
+    no_room = budget is not None and budget[1] - source_base < NO_ROOM
+    if no_room:
+        variable = variable[:0]
 
     first = _attempt(motion, character, reference, settings, model, variable, feet, keys, budget, None)
 
@@ -225,9 +233,10 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
         return _attempt(motion, character, reference, replace(settings, penalty_scale=unit), model, variable,
                         feet, keys, budget, first.solver)
 
-    chosen, tried = (first, [first]) if budget is None else _ladder(first, solve, settings)
+    chosen, tried = (first, [first]) if budget is None or no_room else _ladder(first, solve, settings)
     solver = chosen.solver
     delta, kept, after, fie_a, capped, _, budget_label = chosen.frames
+    budget_label = "input" if no_room else budget_label
     counter = solver.counter
     start = time.perf_counter()
     out_rot = np.stack([counter.rotations(t, delta[t]) if kept[t] != KEPT_INPUT else motion.rotations[t]

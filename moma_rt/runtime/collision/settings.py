@@ -91,7 +91,9 @@ class OptimizerSettings:
         source_budget: given the source clip (``optimize_collisions(..., source=...)``, a
             :class:`~.budget.SourceAnchor`; the Retargeter always gives it), the output's MSE against the
             source is at most ``1 + source_budget`` times the input's (issue 11's +15%): the unit is chosen
-            per clip on the ladder below, and a correction still over it is scaled down (:mod:`.clip`).
+            per clip on the ladder below, and a correction still over it is scaled down (:mod:`.clip`); a
+            budget with no room (``optimizer.NO_ROOM``: a clip copied exactly onto its own rig) gives the
+            input back unsolved.
             None: no budget, ``penalty_scale`` alone.
         ladder_down, ladder_up: the ladder of units, as multiples of ``penalty_scale``: an output over the
             budget is solved again at the ``ladder_down`` units in turn until one is within it, and an output
