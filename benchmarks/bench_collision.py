@@ -128,12 +128,11 @@ def product_anchor(source, character):
                              rtg.canonical_rig(character.skeleton, None))
 
 
-def mse_to_source(motion, character, source, source_height: float | None = None) -> float | None:
+def mse_to_source(motion, character, source) -> float | None:
     """MSE against the source clip on joints mapped to the same slot, positions relative to the hips, each
     side divided by its rig's height (the canonical T-pose's, one definition for both sides; before stop 33
     the source skeleton's height against the character's mesh height, which differ by up to 45%: the
-    Wizard's 2.10 against 3.06, so a clip on its own rig measured 7e-3 instead of 0). ``source_height``
-    overrides the source's."""
+    Wizard's 2.10 against 3.06, so a clip on its own rig measured 7e-3 instead of 0)."""
     try:
         from moma_rt.slots import map_skeleton
     except ImportError:
@@ -141,8 +140,8 @@ def mse_to_source(motion, character, source, source_height: float | None = None)
     try:
         ms = map_skeleton(source.skeleton).joint_slots
         mt = map_skeleton(motion.skeleton).joint_slots
-        heights = (rtg.canonical_rig(source.skeleton, None, motion=source).height if source_height is None
-                   else source_height, rtg.canonical_rig(character.skeleton, None).height)
+        heights = (rtg.canonical_rig(source.skeleton, None, motion=source).height,
+                   rtg.canonical_rig(character.skeleton, None).height)
     except Exception:  # noqa: BLE001 - a mapping failure just drops this column
         return None
     pairs = [(i, int(np.flatnonzero(mt == s)[0])) for i, s in enumerate(ms) if s >= 0 and np.any(mt == s)]

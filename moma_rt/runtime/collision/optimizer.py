@@ -173,11 +173,16 @@ def _attempt(motion, character, reference, settings: OptimizerSettings, model, v
     setup = time.perf_counter()
     frames = _all_frames(solver, motion.num_frames, settings.solved(), budget)
     nt = motion.num_frames
-    # Each key frame's time covers the frames up to the next key frame.
-    span = np.searchsorted(keys, np.arange(nt), side="right") - 1
-    per_key = np.bincount(span, minlength=keys.shape[0])[span]
+    span, per_key = _key_spans(keys, nt)
     ms = solver.ms[span] / per_key + (time.perf_counter() - setup) * 1e3 / max(nt, 1)
     return _Attempt(solver, frames, ms, _pairs_removed(solver, frames), bool(frames[5]))
+
+
+def _key_spans(keys: np.ndarray, nt: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's key frame (the last at or before it) and how many frames that key frame covers: a key
+    frame's time and iterations are spread over the frames up to the next one. -> (T,), (T,)"""
+    span = np.searchsorted(keys, np.arange(nt), side="right") - 1
+    return span, np.bincount(span, minlength=keys.shape[0])[span]
 
 
 def _ladder(first: _Attempt, solve, settings: OptimizerSettings) -> tuple[_Attempt, list[_Attempt]]:
@@ -187,13 +192,15 @@ def _ladder(first: _Attempt, solve, settings: OptimizerSettings) -> tuple[_Attem
     (all within the budget after :func:`.clip._source_capped`), the lower unit on a tie.
     -> the chosen attempt, every attempt"""
     tried = [first]
-    total = max(sum(first.solver.input_pairs(t) for t in range(first.solver.counter.motion.num_frames)), 1)
     if first.over_budget:
         for factor in settings.ladder_down:
             tried.append(solve(settings.penalty_scale * factor))
             if not tried[-1].over_budget:
                 break
-    else:
+    elif settings.ladder_up:
+        # Every input frame counted in full once: only the climb needs the clip's total.
+        solver = first.solver
+        total = max(sum(solver.input_pairs(t) for t in range(solver.counter.motion.num_frames)), 1)
         for factor in settings.ladder_up:
             if tried[-1].over_budget or tried[-1].removed >= settings.removal_goal * total:
                 break
@@ -241,8 +248,7 @@ def _optimize(motion, character, reference, settings: OptimizerSettings, model, 
     start = time.perf_counter()
     out_rot = np.stack([counter.rotations(t, delta[t]) if kept[t] != KEPT_INPUT else motion.rotations[t]
                         for t in range(nt)]) if nt else motion.rotations.copy()
-    span = np.searchsorted(keys, np.arange(nt), side="right") - 1
-    per_key = np.bincount(span, minlength=keys.shape[0])[span]
+    span, per_key = _key_spans(keys, nt)
     iters = sum(a.solver.iterations[span] for a in tried) / per_key
     evals = sum(a.solver.evaluations[span] for a in tried) / per_key
     first_pairs = np.zeros(nt, dtype=np.int64)

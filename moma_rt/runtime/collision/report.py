@@ -83,7 +83,8 @@ class CollisionReport:
                     iterations=float(np.mean(self.iterations)), detections=float(np.mean(self.detections)),
                     frames_checked=int(np.sum(kept == KEPT_CHECKED)),
                     frames_input=int(np.sum(kept == KEPT_INPUT)), jerk_capped=self.jerk_capped,
-                    source_capped=self.source_capped, source_budget=settings.source_budget, units_tried=[float(u) for u, _, _ in self.ladder],
+                    source_capped=self.source_capped, source_budget=settings.source_budget,
+                    units_tried=[float(u) for u, _, _ in self.ladder],
                     source_mse_change=(None if self.source_mse is None or not self.source_mse[0] > 0 else
                                        float(100.0 * (self.source_mse[1] / self.source_mse[0] - 1.0))))
 
